@@ -1,0 +1,34 @@
+# Planner settings shared by mpc_cvel, mpc_sopt, mpg and lmpg (design.md §4). SI units.
+model:
+  horizon: 20             # K stages
+  dt_s: 0.1               # stage length: a 2 s horizon
+  replan_period_s: 0.05   # a new plan every 50 ms
+limits:                   # h(u) >= 0
+  jerk_max: 50.0          # m/s^3, per axis
+  accel_xy_max: 8.0       # m/s^2
+  accel_z_min: -7.0       # m/s^2 (gravity-compensated)
+  accel_z_max: 5.0        # m/s^2
+  dv_theta_max: 7.0       # m/s^2
+  v_theta_max_factor: 1.3 # v_theta <= 1.3 x the attacker's speed limit
+cost:                     # paper Eq. 4
+  q_c: 10.0
+  q_c_gate_gain: 2.0      # contouring weight x3 at a gate (Romero et al. 2022 raise it near gates)
+  q_c_gate_width_m: 0.5
+  q_l: 100.0
+  q_jerk: 0.01
+  q_dv_theta: 0.1
+  mu: 5.0               # progress reward: high enough that overtaking beats following
+  q_col: 3000.0
+  q_vel: 100.0
+margins:
+  collision_m: 0.15       # plan with r_col + 0.15 m
+  speed_mps: 0.25         # plan 0.25 m/s under the role's limit
+sqp:
+  max_iterations: 8
+  max_iterations_cold: 40
+  step_tolerance: 0.05      # m/s^3 of jerk: below this a step moves a knot by < 1e-5 m
+  cost_tolerance: 1.0e-4
+  time_budget_s: 0.05
+  regularisation: 1.0e-6
+  line_search_steps: 8
+  qp_eps_abs: 1.0e-7

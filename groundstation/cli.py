@@ -1,0 +1,174 @@
+"""``groundstation`` command line: ``groundstation race ...``.
+
+Exit codes: 0 success, 2 bad arguments or a bad config/track file (the message names file, field and
+reason), 1 an unexpected failure.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+EXIT_USAGE = 2
+
+
+def _configure_threads() -> None:
+    # Planner timing is thread CPU time: keep BLAS and OpenMP from spreading work to other threads.
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+
+
+def _parse_delays(items: list[str], players: list[str]) -> tuple[float, ...]:
+    delays = [0.0] * len(players)
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep:
+            raise ValueError(f"--delay expects P=SECONDS (P a player index or planner name), got {item!r}")
+        if key.isdigit():
+            idx = int(key)
+            if idx >= len(players):
+                raise ValueError(f"--delay {item}: there is no player {idx}")
+            targets = [idx]
+        else:
+            targets = [i for i, name in enumerate(players) if name == key]
+            if not targets:
+                raise ValueError(f"--delay {item}: no player runs planner {key!r} (players: {', '.join(players)})")
+        try:
+            seconds = float(value)
+        except ValueError:
+            raise ValueError(f"--delay {item}: {value!r} is not a number of seconds") from None
+        if seconds < 0:
+            raise ValueError(f"--delay {item}: a delay must be >= 0 s")
+        for i in targets:
+            delays[i] = seconds
+    return tuple(delays)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="groundstation", description="Head-to-head drone racing groundstation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    race = sub.add_parser("race", help="run one race (or a time trial with one player)",
+                          description="Run one race between two planners (or a time trial with one).")
+    race.add_argument("--players", nargs="+", required=True, metavar="PLANNER",
+                      help="one or two planner names (first = player 0, the starting attacker unless --swap)")
+    race.add_argument("--track", default="lemniscate", help="track name (configs/tracks) or path to a track file")
+    race.add_argument("--speed", default="high", help="speed setting: low, high, or a rules file")
+    race.add_argument("--mode", default="sync", choices=["sync", "delay", "async"], help="execution mode")
+    race.add_argument("--delay", action="append", default=[], metavar="P=SECONDS",
+                      help="delay mode: player P's plans apply SECONDS late (P: index or planner name)")
+    race.add_argument("--compute-scale", type=float, default=1.0,
+                      help="async mode: multiply measured compute times (emulate slower hardware)")
+    race.add_argument("--laps", type=int, default=None, help="laps to race (default: the rules', 5)")
+    race.add_argument("--seed", type=int, default=0, help="seed of the start draw and noise")
+    race.add_argument("--swap", action="store_true", help="exchange the players' roles and start positions")
+    race.add_argument("--noise", type=float, default=None, help="jerk input noise std, m/s^3 (default: config)")
+    race.add_argument("--world", default="fast", choices=["fast"], help="simulation fidelity")
+    race.add_argument("--planner-config", default=None, help="planner settings file (default configs/planner.yaml)")
+    race.add_argument("--world-config", default=None, help="world settings file (default configs/world.yaml)")
+    race.add_argument("--out", default=None, help="output folder (default runs/<track>-<speed>-<mode>-seed<N>)")
+    race.add_argument("--quiet", action="store_true", help="no live progress line")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    _configure_threads()
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if args.command == "race":
+        return _race(args)
+    parser.error(f"unknown command {args.command}")
+    return EXIT_USAGE
+
+
+def _race(args) -> int:
+    from groundstation.outputs import result_dict, summary_table, write_json_atomic
+    from groundstation.plots import plot_trajectories
+    from groundstation.race import RaceSetup, run_race
+    from planners.config import ConfigError
+    from planners.registry import planner_names
+    from sim_hil.execution import ExecutionMode
+
+    def fail(message: str) -> int:
+        print(f"groundstation race: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+
+    unknown = [p for p in args.players if p not in planner_names()]
+    if unknown:
+        return fail(f"unknown planner {unknown[0]!r}; known planners: {', '.join(planner_names())}")
+    if len(args.players) > 2:
+        return fail(f"a race has one or two players, got {len(args.players)}")
+    try:
+        delays = _parse_delays(args.delay, args.players)
+        if args.delay and args.mode != "delay":
+            return fail("--delay needs --mode delay")
+        mode = ExecutionMode(args.mode, delays, args.compute_scale)
+        if args.laps is not None and args.laps < 1:
+            return fail(f"--laps must be >= 1, got {args.laps}")
+        setup = RaceSetup(tuple(args.players), args.track, args.speed, mode, args.seed, args.swap, args.laps,
+                          args.noise, args.planner_config, args.world_config)
+    except ValueError as exc:
+        return fail(str(exc))
+    default_out = Path("runs") / f"{Path(args.track).stem}-{Path(args.speed).stem}-{args.mode}-seed{args.seed}"
+    out = Path(args.out) if args.out else default_out
+    ticker = _Ticker(args.players, enabled=not args.quiet)
+    try:
+        outcome = run_race(setup, on_tick=ticker)
+    except (ConfigError, FileNotFoundError) as exc:
+        return fail(str(exc))
+    ticker.close()
+    write_json_atomic(out / "result.json", result_dict(outcome))
+    outcome.log.save(out / "trajectories.npz")
+    title = f"{outcome.track.name}, {outcome.rules.speed} speed, {setup.mode.kind}, seed {setup.seed}"
+    plot_trajectories(outcome.track, outcome.log.t, outcome.log.p, outcome.result, list(args.players),
+                      out / "trajectories.png", title)
+    print(summary_table(outcome))
+    print(f"Wrote {out / 'result.json'}, {out / 'trajectories.png'} and {out / 'trajectories.npz'}")
+    return 0
+
+
+class _Ticker:
+    """Live progress line on stderr: a rewritten line on a terminal, a line every 10 s of race time otherwise."""
+
+    def __init__(self, names: list[str], enabled: bool = True):
+        self.names = names
+        self.enabled = enabled
+        self.tty = sys.stderr.isatty()
+        self._last_wall = 0.0
+        self._last_t = -1e9
+        self._printed = False
+
+    def __call__(self, t, referee, world, events) -> None:
+        if not self.enabled:
+            return
+        now = time.monotonic()
+        if self.tty and now - self._last_wall < 0.25:
+            return
+        if not self.tty and t - self._last_t < 10.0:
+            return
+        self._last_wall, self._last_t = now, t
+        parts = [f"t={t:6.1f} s"]
+        for i, name in enumerate(self.names):
+            role = "A" if (len(self.names) == 2 and i == referee.attacker) else ("D" if len(self.names) == 2 else "")
+            speed = float((world.velocities[i] ** 2).sum() ** 0.5)
+            parts.append(f"P{i} {name}[{role}] lap {referee.laps_completed(i)}/{referee.rules.laps} "
+                         f"{referee.progress_past_start(i):6.1f} m {speed:4.2f} m/s")
+        if len(self.names) == 2:
+            parts.append(f"overtakes {referee.overtakes}")
+        line = " | ".join(parts)
+        if self.tty:
+            sys.stderr.write("\r" + line[:160].ljust(160))
+        else:
+            sys.stderr.write(line + "\n")
+        sys.stderr.flush()
+        self._printed = True
+
+    def close(self) -> None:
+        if self.enabled and self.tty and self._printed:
+            sys.stderr.write("\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,124 @@
+"""Planner settings shared by every planner: model, limits, cost weights, margins, solver options.
+
+Loaded from ``configs/planner.yaml`` (or a user file) by :func:`load_planner_config`. The speed setting's
+rules (``planners.rules``) complete them: the speed a player plans for is its role's limit minus
+``margins.speed_mps``, the collision radius it plans with is ``r_col + margins.collision_m``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import configs
+from planners.config import load_config, require
+from planners.dynamics import ActuationLimits, PointMassModel
+from planners.rules import Rules
+
+
+@dataclass(frozen=True)
+class ModelSettings:
+    horizon: int              # K, planner stages
+    dt_s: float               # planner stage length, s
+    replan_period_s: float    # how often a planner is asked for a new plan, s
+
+    def __post_init__(self):
+        require(self.horizon >= 2, "horizon", "must be at least 2 stages")
+        require(self.dt_s > 0, "dt_s", "must be positive")
+        require(self.replan_period_s > 0, "replan_period_s", "must be positive")
+
+
+@dataclass(frozen=True)
+class LimitSettings:
+    jerk_max: float             # |j_i| <= jerk_max, m/s^3
+    accel_xy_max: float         # |a_x|, |a_y| <= accel_xy_max, m/s^2
+    accel_z_min: float          # a_z >= accel_z_min, m/s^2 (gravity-compensated: thrust limits)
+    accel_z_max: float          # a_z <= accel_z_max, m/s^2
+    dv_theta_max: float         # |dv_theta| <= dv_theta_max, m/s^2
+    v_theta_max_factor: float   # 0 <= v_theta <= factor * attacker speed limit
+
+    def __post_init__(self):
+        for name in ("jerk_max", "accel_xy_max", "accel_z_max", "dv_theta_max", "v_theta_max_factor"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        require(self.accel_z_min < 0, "accel_z_min", "must be negative (the drone must be able to descend)")
+
+
+@dataclass(frozen=True)
+class CostWeights:
+    """Weights of the racing cost J^i (paper Eq. 4)."""
+
+    q_c: float              # contouring error weight, 1/m^2
+    q_c_gate_gain: float    # q_c rises to q_c (1 + gain) at a gate ...
+    q_c_gate_width_m: float # ... with a Gaussian profile of this standard deviation along the track
+    q_l: float              # lag error weight
+    q_jerk: float           # input regularisation, jerk
+    q_dv_theta: float       # input regularisation, progress acceleration
+    mu: float               # progress reward per (m/s) of v_theta
+    q_col: float            # attacker-only collision penalty
+    q_vel: float            # velocity-limit penalty
+
+    def __post_init__(self):
+        for name in ("q_c", "q_l", "q_jerk", "q_dv_theta", "q_c_gate_width_m"):
+            require(getattr(self, name) > 0, name, "must be positive")
+        for name in ("q_c_gate_gain", "mu", "q_col", "q_vel"):
+            require(getattr(self, name) >= 0, name, "must be >= 0")
+
+
+@dataclass(frozen=True)
+class Margins:
+    collision_m: float   # planned collision radius = r_col + this
+    speed_mps: float     # planned speed limit = role's limit - this
+
+    def __post_init__(self):
+        require(self.collision_m >= 0, "collision_m", "must be >= 0")
+        require(self.speed_mps >= 0, "speed_mps", "must be >= 0")
+
+
+@dataclass(frozen=True)
+class SQPSettings:
+    """Gauss-Newton SQP of the contouring MPC."""
+
+    max_iterations: int        # per warm-started solve
+    max_iterations_cold: int   # for the first solve of a race
+    step_tolerance: float      # stop when the max input change of a step is below this
+    cost_tolerance: float      # ... or the relative cost decrease is below this
+    time_budget_s: float       # stop (with the best iterate so far) after this much wall time
+    regularisation: float      # added to the Gauss-Newton Hessian's diagonal
+    line_search_steps: int     # backtracking halvings before a step is rejected
+    qp_eps_abs: float          # proxsuite absolute tolerance
+
+    def __post_init__(self):
+        require(self.max_iterations >= 1, "max_iterations", "must be >= 1")
+        require(self.max_iterations_cold >= self.max_iterations, "max_iterations_cold", "must be >= max_iterations")
+        require(self.time_budget_s > 0, "time_budget_s", "must be positive")
+        require(self.regularisation >= 0, "regularisation", "must be >= 0")
+        require(self.line_search_steps >= 0, "line_search_steps", "must be >= 0")
+        require(self.qp_eps_abs > 0, "qp_eps_abs", "must be positive")
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    model: ModelSettings
+    limits: LimitSettings
+    cost: CostWeights
+    margins: Margins
+    sqp: SQPSettings
+
+    def point_mass(self) -> PointMassModel:
+        return PointMassModel(self.model.dt_s, self.model.horizon)
+
+    def actuation_limits(self, rules: Rules) -> ActuationLimits:
+        lim = self.limits
+        return ActuationLimits(lim.jerk_max, lim.accel_xy_max, lim.accel_z_min, lim.accel_z_max, lim.dv_theta_max,
+                               lim.v_theta_max_factor * rules.attacker_max_speed_mps)
+
+    def planned_speed(self, rules: Rules, attacker: bool) -> float:
+        return max(0.1, rules.max_speed(attacker) - self.margins.speed_mps)
+
+    def planned_collision_radius(self, rules: Rules) -> float:
+        return rules.collision_radius_m + self.margins.collision_m
+
+
+def load_planner_config(path: str | Path | None = None) -> PlannerConfig:
+    """``configs/planner.yaml`` or the given file."""
+    return load_config(PlannerConfig, path if path is not None else configs.CONFIG_DIR / "planner.yaml")

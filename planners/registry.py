@@ -1,0 +1,55 @@
+"""Planner registry: names -> factories, so that new planners plug in without touching the race.
+
+A factory takes a :class:`PlannerContext` and returns an object with the ``Planner`` interface
+(``planners.plan``). Built-in planners are imported lazily, on first use, so that e.g. torch is only
+imported when a learned planner is asked for.
+"""
+
+from __future__ import annotations
+
+import importlib
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from planners.plan import Planner
+from planners.planner_config import PlannerConfig
+from planners.rules import Rules
+from planners.track import Track
+
+
+@dataclass(frozen=True)
+class PlannerContext:
+    """What every planner is built from."""
+
+    track: Track
+    rules: Rules
+    config: PlannerConfig
+
+
+Factory = Callable[[PlannerContext], Planner]
+
+#: Built-in planners: name -> "module:function" of its factory.
+_BUILTIN = {
+    "mpc_cvel": "planners.mpc:make_mpc_cvel",
+    "mpc_sopt": "planners.mpc:make_mpc_sopt",
+}
+_REGISTERED: dict[str, Factory] = {}
+
+
+def register(name: str, factory: Factory) -> None:
+    """Add a planner under ``name`` (an existing name is replaced)."""
+    _REGISTERED[name] = factory
+
+
+def planner_names() -> list[str]:
+    return sorted(set(_BUILTIN) | set(_REGISTERED))
+
+
+def make_planner(name: str, ctx: PlannerContext) -> Planner:
+    """Build the planner ``name``; ``KeyError`` with the list of known names if there is none."""
+    if name in _REGISTERED:
+        return _REGISTERED[name](ctx)
+    if name in _BUILTIN:
+        module, func = _BUILTIN[name].split(":")
+        return getattr(importlib.import_module(module), func)(ctx)
+    raise KeyError(f"unknown planner {name!r}; known planners: {', '.join(planner_names())}")

@@ -1,0 +1,202 @@
+"""Gauss-Newton SQP for one player's contouring problem (paper Eq. 2 with a fixed opponent, i.e. Eq. 3).
+
+Decision variables are the inputs ``U = u[0..K-1]`` (4K); states follow exactly from the linear model,
+``X = Sx x0 + Su U`` (condensing). The cost ``|r(X, U)|^2 + l(X)`` (``planners.cost``) is linearised at each
+iterate; the step solves the convex QP
+
+    min_d  1/2 d^T (2 J^T J + rho I) d + g^T d   s.t.  u_lb <= U + d <= u_ub,  x_lb <= X + Su d <= x_ub
+
+(the actuation limits ``h(u) >= 0``) with a warm-started proxsuite dense solver, then an Armijo backtracking
+line search on the exact cost. Iterates stay feasible: the warm start is first made feasible by a
+saturating rollout, and the feasible set is convex. If the initial state already violates a state bound
+(noise), that bound is relaxed for the first stages to what the rate limits can reach.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+
+import numpy as np
+import proxsuite
+
+from planners.cost import N_RES, W_QDV, W_QJ, RacingCost, StageContext
+from planners.dynamics import NU, NX, ActuationLimits, PointMassModel
+from planners.plan import PlanStatus
+from planners.planner_config import SQPSettings
+
+#: Residual rows (planners.cost.stage_terms) that depend on the states; rows 4-7 are sqrt(q) * u.
+_STATE_RESIDUALS = np.array([0, 1, 2, 3, 8, 9])
+
+
+@dataclass
+class SQPResult:
+    us: np.ndarray        # (K, 4)
+    xs: np.ndarray        # (K + 1, 11), x[0] = x0
+    cost: float
+    iterations: int
+    status: PlanStatus
+    message: str = ""
+
+
+class GaussNewtonSQP:
+    """Solver for ``min_U J(X(U), U)`` subject to the actuation limits; one instance per problem shape."""
+
+    def __init__(self, model: PointMassModel, limits: ActuationLimits, cost: RacingCost, settings: SQPSettings):
+        self.model = model
+        self.limits = limits
+        self.cost = cost
+        self.settings = settings
+        k = model.horizon
+        self.k = k
+        self.sx, self.su = model.condensed
+        self._su3 = self.su.reshape(k, NX, k * NU)
+        self._idx = limits.constrained_states()
+        rows = (np.arange(k)[:, None] * NX + self._idx[None, :]).ravel()
+        self._c = np.ascontiguousarray(self.su[rows])
+        self._ulb, self._uub = limits.input_bounds()
+        xlb, xub = limits.state_bounds()
+        self._xlb, self._xub = xlb[self._idx], xub[self._idx]
+        dt = model.dt
+        self._rate = np.array([limits.jerk_max * dt] * 3 + [limits.dv_theta_max * dt])
+        n = k * NU
+        self._qp = proxsuite.proxqp.dense.QP(n, 0, len(rows), True)
+        self._qp.settings.eps_abs = settings.qp_eps_abs
+        self._qp.settings.eps_rel = 0.0
+        self._qp.settings.verbose = False
+        self._qp_initialised = False
+        self._stage = np.arange(k)
+        self._diag = np.diag_indices(n)
+        self._input_curvature = np.zeros(n)
+        self.stats_unconstrained = 0
+        self.stats_qp = 0
+
+    # ------------------------------------------------------------------ constraints
+    def state_bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K, 4) lower/upper bounds of the constrained states, relaxed where x0 starts outside them."""
+        c0 = x0[self._idx]
+        steps = np.arange(1, self.k + 1)[:, None] * self._rate[None, :]
+        lb = np.minimum(self._xlb[None, :], c0[None, :] + steps)
+        ub = np.maximum(self._xub[None, :], c0[None, :] - steps)
+        return lb, ub
+
+    def rollout(self, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """States x[1..K] as (K, 11)."""
+        return (self.sx @ x0 + self.su @ us.ravel()).reshape(self.k, NX)
+
+    def make_feasible(self, x0: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """Clip ``us`` to the input box and, stage by stage, to inputs that keep the states in bounds."""
+        us = np.clip(us, self._ulb, self._uub)
+        lb, ub = self.state_bounds(x0)
+        xs = self.rollout(x0, us)
+        c = xs[:, self._idx]
+        if np.all(c >= lb - 1e-9) and np.all(c <= ub + 1e-9):
+            return us
+        dt = self.model.dt
+        us = us.copy()
+        cur = x0[self._idx].copy()  # accelerations and v_theta are pure integrators of the inputs
+        for k in range(self.k):
+            lo = np.maximum(self._ulb, (lb[k] - cur) / dt)
+            hi = np.minimum(self._uub, (ub[k] - cur) / dt)
+            us[k] = np.clip(us[k], lo, np.maximum(lo, hi))
+            cur = cur + us[k] * dt
+        return us
+
+    # ------------------------------------------------------------------ solve
+    def solve(self, x0: np.ndarray, us_guess: np.ndarray, ctx: StageContext, max_iterations: int,
+              time_budget_s: float | None = None) -> SQPResult:
+        start = time.perf_counter()
+        budget = self.settings.time_budget_s if time_budget_s is None else time_budget_s
+        s = self.settings
+        us = self.make_feasible(x0, us_guess)
+        xs = self.rollout(x0, us)
+        cost = self.cost.value(xs, us, ctx)
+        if not np.isfinite(cost):
+            return SQPResult(us, self._with_x0(x0, xs), cost, 0, PlanStatus.FAILED, "cost is not finite")
+        lb, ub = self.state_bounds(x0)
+        q_input = np.empty((self.k, NU))
+        q_input[:, :3] = ctx.weights[:, W_QJ, None]
+        q_input[:, 3] = ctx.weights[:, W_QDV]
+        self._input_curvature = 2.0 * q_input.ravel() + s.regularisation
+        status, message = PlanStatus.MAX_ITER, ""
+        iterations = 0
+        for iterations in range(1, max_iterations + 1):
+            r, r_x, r_u, l_x = self.cost.gauss_newton(xs, us, ctx)
+            jac = np.matmul(r_x, self._su3)  # (K, 10, 4K): d r_k / d U through the states
+            jac.reshape(self.k, N_RES, self.k, NU)[self._stage, :, self._stage, :] += r_u
+            grad = 2.0 * (jac.reshape(-1, self.k * NU).T @ r.ravel()) + self.su.T @ l_x.ravel()
+            # The input-regularisation residuals are linear in u alone: their J^T J is a constant diagonal,
+            # added directly instead of through the dense product of the other residual rows.
+            state_rows = jac[:, _STATE_RESIDUALS, :].reshape(-1, self.k * NU)
+            hess = 2.0 * (state_rows.T @ state_rows)
+            hess[self._diag] += self._input_curvature
+            c_now = xs[:, self._idx]
+            step = self._qp_step(hess, grad, us, (lb - c_now).ravel(), (ub - c_now).ravel())
+            if step is None:
+                if iterations == 1:
+                    return SQPResult(us, self._with_x0(x0, xs), cost, iterations, PlanStatus.FAILED,
+                                     "the QP subproblem failed")
+                status, message = PlanStatus.MAX_ITER, "QP subproblem failed; kept the last iterate"
+                break
+            if np.max(np.abs(step)) < s.step_tolerance:
+                status = PlanStatus.OK
+                break
+            slope = float(grad @ step.ravel())
+            if -slope < s.cost_tolerance * (1.0 + abs(cost)):
+                status = PlanStatus.OK  # the model predicts no meaningful decrease: stationary
+                break
+            alpha, accepted = 1.0, False
+            for _ in range(s.line_search_steps + 1):
+                us_try = us + alpha * step
+                xs_try = self.rollout(x0, us_try)
+                cost_try = self.cost.value(xs_try, us_try, ctx)
+                if np.isfinite(cost_try) and cost_try <= cost + 1e-4 * alpha * min(slope, 0.0):
+                    accepted = True
+                    break
+                alpha *= 0.5
+            if not accepted:
+                status, message = PlanStatus.OK, "no descent along the QP step: stationary to line-search accuracy"
+                break
+            decrease = cost - cost_try
+            us, xs, cost = us_try, xs_try, cost_try
+            if alpha * np.max(np.abs(step)) < s.step_tolerance or decrease < s.cost_tolerance * (1.0 + abs(cost)):
+                status = PlanStatus.OK
+                break
+            if time.perf_counter() - start > budget:
+                status, message = PlanStatus.TIME_LIMIT, f"time budget {budget * 1e3:.0f} ms reached"
+                break
+        return SQPResult(us, self._with_x0(x0, xs), cost, iterations, status, message)
+
+    def _qp_step(self, hess, grad, us, c_lb, c_ub) -> np.ndarray | None:
+        qp = self._qp
+        u = us.ravel()
+        l_box = np.tile(self._ulb, self.k) - u
+        u_box = np.tile(self._uub, self.k) - u
+        # The QP is strictly convex: if the unconstrained minimiser satisfies every bound, it is the solution.
+        try:
+            free = -np.linalg.solve(hess, grad)
+        except np.linalg.LinAlgError:
+            free = None
+        if free is not None and np.all(free >= l_box) and np.all(free <= u_box):
+            c_free = self._c @ free
+            if np.all(c_free >= c_lb) and np.all(c_free <= c_ub):
+                self.stats_unconstrained += 1
+                return free.reshape(self.k, NU)
+        self.stats_qp += 1
+        if not self._qp_initialised:
+            qp.init(hess, grad, None, None, self._c, c_lb, c_ub, l_box, u_box)
+            self._qp_initialised = True
+        else:
+            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+            qp.update(H=hess, g=grad, l=c_lb, u=c_ub, l_box=l_box, u_box=u_box)
+        qp.solve()
+        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            return None
+        step = np.array(qp.results.x)
+        if not np.all(np.isfinite(step)):
+            return None
+        return step.reshape(self.k, NU)
+
+    @staticmethod
+    def _with_x0(x0, xs):
+        return np.vstack([x0[None, :], xs])
