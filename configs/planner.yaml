@@ -27,7 +27,7 @@ sqp:
   max_iterations: 8
   max_iterations_cold: 40
   step_tolerance: 0.05      # m/s^3 of jerk: below this a step moves a knot by < 1e-5 m
-  cost_tolerance: 1.0e-4
+  cost_tolerance: 1.0e-3    # ... or the predicted decrease is below 0.1 % of the cost
   time_budget_s: 0.05
   regularisation: 1.0e-6
   line_search_steps: 8

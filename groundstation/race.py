@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from groundstation.referee import RaceEvent, RaceResult, Referee
 from planners.plan import Observation, PlanStatus, PlayerState
@@ -105,7 +106,17 @@ class RaceOutcome:
 
 def run_race(setup: RaceSetup, *, on_tick=None, planner_config: PlannerConfig | None = None,
              world_config: WorldConfig | None = None) -> RaceOutcome:
-    """Run one race to its end. ``on_tick(t, referee, world, events)`` is called after every step's judging."""
+    """Run one race to its end. ``on_tick(t, referee, world, events)`` is called after every step's judging.
+
+    Numerics run on one BLAS thread: multi-threaded BLAS sums in a varying order, which would make the same
+    seed give (slightly) different races, and would hide compute from the thread CPU time async mode uses.
+    """
+    with threadpool_limits(limits=1):
+        return _run_race(setup, on_tick, planner_config, world_config)
+
+
+def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
+              world_config: WorldConfig | None) -> RaceOutcome:
     track = load_track(setup.track)
     rules = load_rules(setup.speed)
     if setup.laps is not None:

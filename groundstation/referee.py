@@ -213,18 +213,22 @@ class Referee:
             self.progress[i] = s
             if s >= track.start_s:  # starting on or past the line: that counts as the lap-0 crossing
                 self._line_crossings[i].append(t)
-        self._gate_queue = [self._gate_schedule(self.progress[i] - track.start_s) for i in range(self.n)]
+        self._gate_queue = [self._gate_schedule(self.progress[i] - track.start_s, p[i]) for i in range(self.n)]
         role = "" if self.n == 1 else f"; player {self.attacker} starts as attacker"
         new.append(RaceEvent(t, "start", None, f"race start on {track.name}{role}"))
 
-    def _gate_schedule(self, rel0: float) -> list[_GateCheck]:
-        """Gate occurrences still ahead of a player starting ``rel0`` metres past the start line."""
-        track, laps = self.track, self.rules.laps
+    def _gate_schedule(self, rel0: float, p0: np.ndarray) -> list[_GateCheck]:
+        """Gate occurrences still ahead of a player starting at ``p0``, ``rel0`` metres past the start line.
+
+        A gate within ``gate_window_m`` of the start counts only if the player starts before its plane: one it
+        starts on or past can no longer be crossed (a crossing goes from before the plane to on or past it).
+        """
+        track, laps, window = self.track, self.rules.laps, self.rules.gate_window_m
         out = []
         for lap in range(laps):
             for g in track.gates:
                 at = (g.s - track.start_s) % track.length + lap * track.length
-                if at > rel0 - self.rules.gate_window_m:
+                if at > rel0 + window or (at > rel0 - window and (p0 - g.center) @ g.normal < 0.0):
                     out.append(_GateCheck(g.index, at))
         return sorted(out, key=lambda c: c.at)
 

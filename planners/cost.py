@@ -11,8 +11,9 @@ the same time)::
 
 with ``e = p - p_d(theta)``, ``t = p_d'(theta) / |p_d'(theta)|``, lag ``e_l = t . e`` and contouring
 ``e_c = e - e_l t``. Everything but the progress term is a sum of squares, so the cost is written as
-``|r|^2 + l`` with a residual vector ``r`` (10 per stage) and a linear part ``l``: the MPC's Gauss-Newton SQP
-uses ``r`` and its Jacobians, the game (MPG) differentiates the same expression twice.
+``sum_i q_i e_i^2 + l`` with a residual vector ``e`` (10 per stage), its weights ``q`` and a linear part ``l``:
+the MPC's Gauss-Newton SQP uses ``r = sqrt(q) e`` and its Jacobians, the game (MPG) and the IPOPT reference
+differentiate the same expression twice.
 
 The track enters as parameters, not as code, so one compiled function serves every track: per stage the
 centre line's Taylor cubic ``p_d(theta) = c0 + c1 d + c2 d^2 + c3 d^3`` with ``d = theta - theta_bar``.
@@ -37,14 +38,16 @@ N_RES = 10       # residuals per stage
 # Stage weight vector layout.
 W_QC, W_QL, W_QJ, W_QDV, W_MU, W_QCOL, W_RCOL, W_QVEL, W_VMAX, W_VTHETA_OPP = range(10)
 N_W = 10
-_EPS_DIST = 1e-6  # smooths |p - p_opp| at 0, m^2
+DIST_SMOOTHING_M2 = 1e-6  # Omega uses sqrt(|p - p_opp|^2 + this): smooth at 0, m^2
 
 
 def stage_terms(x, u, p_opp, track, w):
-    """Symbolic residual ``r`` (10,) and linear part ``l`` of one stage: stage cost ``= |r|^2 + l``.
+    """Symbolic terms of one stage: residuals ``e`` (10,), their weights ``q`` (10,) and the linear part ``l``;
+    the stage cost is ``sum(q * e**2) + l``.
 
     ``x`` (11) state, ``u`` (4) input, ``p_opp`` (3) opponent position, ``track`` (13) local centre line,
-    ``w`` (10) weights (layout ``W_*``). Works on CasADi SX or MX.
+    ``w`` (10) weights (layout ``W_*``). Works on CasADi SX or MX. The weights stay outside any square root,
+    so derivatives in every input are finite even where a weight is zero.
     """
     p, v = x[0:3], x[3:6]
     theta, v_theta = x[THETA], x[VTHETA]
@@ -53,22 +56,28 @@ def stage_terms(x, u, p_opp, track, w):
     p_d = c0 + d * (c1 + d * (c2 + d * c3))
     dp_d = c1 + d * (2.0 * c2 + 3.0 * d * c3)
     t = dp_d / ca.sqrt(ca.sumsqr(dp_d))
-    e = p - p_d
-    e_l = ca.dot(t, e)
-    e_c = e - e_l * t
-    dist = ca.sqrt(ca.sumsqr(p - p_opp) + _EPS_DIST)
+    err = p - p_d
+    e_l = ca.dot(t, err)
+    e_c = err - e_l * t
+    dist = ca.sqrt(ca.sumsqr(p - p_opp) + DIST_SMOOTHING_M2)
     overlap = ca.fmax(0.0, w[W_RCOL] - dist)
     overspeed = ca.fmax(0.0, ca.sumsqr(v) - w[W_VMAX] ** 2)
-    r = ca.vertcat(
-        ca.sqrt(w[W_QL]) * e_l,
-        ca.sqrt(w[W_QC]) * e_c,
-        ca.sqrt(w[W_QJ]) * u[0:3],
-        ca.sqrt(w[W_QDV]) * u[3],
-        ca.sqrt(w[W_QCOL]) * overlap,
-        ca.sqrt(w[W_QVEL]) * overspeed,
-    )
+    e = ca.vertcat(e_l, e_c, u[0:3], u[3], overlap, overspeed)
+    q = ca.vertcat(w[W_QL], w[W_QC], w[W_QC], w[W_QC], w[W_QJ], w[W_QJ], w[W_QJ], w[W_QDV], w[W_QCOL], w[W_QVEL])
     lin = w[W_MU] * (w[W_VTHETA_OPP] - v_theta)
-    return r, lin
+    return e, q, lin
+
+
+def stage_cost(x, u, p_opp, track, w):
+    """The stage cost of Eq. 4 (symbolic): ``sum(q * e**2) + l``."""
+    e, q, lin = stage_terms(x, u, p_opp, track, w)
+    return ca.dot(q, e * e) + lin
+
+
+def residual_weights(weights: np.ndarray) -> np.ndarray:
+    """Numeric ``q`` of :func:`stage_terms` from stage weight rows (K, 10) -> (K, 10)."""
+    idx = [W_QL, W_QC, W_QC, W_QC, W_QJ, W_QJ, W_QJ, W_QDV, W_QCOL, W_QVEL]
+    return weights[:, idx]
 
 
 def stage_symbols():
@@ -78,20 +87,26 @@ def stage_symbols():
 
 
 def stage_cost_function() -> ca.Function:
-    """``stage(x, u, p_opp, track, w) -> (r, l)``."""
+    """``stage(x, u, p_opp, track, w) -> J_k``, the stage cost."""
     args = stage_symbols()
-    r, lin = stage_terms(*args)
-    return ca.Function("stage_cost", list(args), [r, lin], ["x", "u", "p_opp", "track", "w"], ["r", "l"])
+    return ca.Function("stage_cost", list(args), [stage_cost(*args)], ["x", "u", "p_opp", "track", "w"], ["J"])
+
+
+def stage_residual_function() -> ca.Function:
+    """``(x, u, p_opp, track, w) -> (e, q, l)``: the stage's unweighted residuals, weights and linear part."""
+    args = stage_symbols()
+    return ca.Function("stage_terms", list(args), list(stage_terms(*args)), ["x", "u", "p_opp", "track", "w"],
+                       ["e", "q", "l"])
 
 
 def stage_gauss_newton_function() -> ca.Function:
-    """``(x, u, p_opp, track, w) -> (r, dr/dx, dr/du, dl/dx)``, all dense."""
+    """``(x, u, p_opp, track, w) -> (e, de/dx, de/du, dl/dx)``, all dense, residuals unweighted."""
     args = stage_symbols()
     x, u = args[0], args[1]
-    r, lin = stage_terms(*args)
-    outs = [r, ca.jacobian(r, x), ca.jacobian(r, u), ca.gradient(lin, x)]
+    e, _, lin = stage_terms(*args)
+    outs = [e, ca.jacobian(e, x), ca.jacobian(e, u), ca.gradient(lin, x)]
     return ca.Function("stage_gn", list(args), [ca.densify(o) for o in outs],
-                       ["x", "u", "p_opp", "track", "w"], ["r", "r_x", "r_u", "l_x"])
+                       ["x", "u", "p_opp", "track", "w"], ["e", "e_x", "e_u", "l_x"])
 
 
 @dataclass(frozen=True)
@@ -155,8 +170,8 @@ class RacingCost:
     # ------------------------------------------------------------------ evaluation
     def value(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> float:
         """J^i of a horizon: ``xs`` (K, 11) = x[1..K], ``us`` (K, 4) = u[0..K-1]."""
-        r, lin = self._value(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
-        return float(np.sum(r * r) + np.sum(lin))
+        (stage,) = self._value(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
+        return float(np.sum(stage))
 
     def gauss_newton(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext):
         """Residuals and Jacobians per stage: ``r (K, 10)``, ``r_x (K, 10, 11)``, ``r_u (K, 10, 4)``, ``l_x (K, 11)``.
@@ -164,7 +179,9 @@ class RacingCost:
         Returned arrays are fresh copies.
         """
         k = self.horizon
-        r, r_x, r_u, l_x = self._gn(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
-        # CasADi column-major: r_x is 10 x (11K), i.e. memory (11K, 10) -> (K, 11, 10) -> transpose.
-        return (r.copy(), r_x.reshape(k, NX, N_RES).transpose(0, 2, 1).copy(),
-                r_u.reshape(k, NU, N_RES).transpose(0, 2, 1).copy(), l_x.copy())
+        e, e_x, e_u, l_x = self._gn(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
+        root = np.sqrt(residual_weights(ctx.weights))  # (K, 10), computed here: no sqrt(0) in the AD graph
+        # CasADi column-major: e_x is 10 x (11K), i.e. memory (11K, 10) -> (K, 11, 10) -> transpose.
+        r_x = e_x.reshape(k, NX, N_RES).transpose(0, 2, 1) * root[:, :, None]
+        r_u = e_u.reshape(k, NU, N_RES).transpose(0, 2, 1) * root[:, :, None]
+        return e * root, r_x, r_u, l_x.copy()

@@ -37,8 +37,7 @@ def solve_with_ipopt(sqp: GaussNewtonSQP, x0: np.ndarray, us0: np.ndarray, ctx: 
     xs = ca.reshape(ca.DM(sqp.sx) @ x0 + ca.DM(sqp.su) @ u, NX, k)  # column k = x[k+1]
     us = ca.reshape(u, NU, k)
     stage = stage_cost_function().map(k)
-    r, lin = stage(xs, us, ca.DM(ctx.p_opp.T), track_p.T, ca.DM(ctx.weights.T))
-    cost = ca.sumsqr(r) + ca.sum2(lin)
+    cost = ca.sum2(stage(xs, us, ca.DM(ctx.p_opp.T), track_p.T, ca.DM(ctx.weights.T)))
     c_rows = ca.DM(sqp._c) @ u
     lb, ub = sqp.state_bounds(x0)
     free = (sqp.sx @ x0)[(np.arange(k)[:, None] * NX + sqp._idx[None, :]).ravel()]  # bounded rows of Sx x0

@@ -6,7 +6,7 @@ iterate; the step solves the convex QP
 
     min_d  1/2 d^T (2 J^T J + rho I) d + g^T d   s.t.  u_lb <= U + d <= u_ub,  x_lb <= X + Su d <= x_ub
 
-(the actuation limits ``h(u) >= 0``) with a warm-started proxsuite dense solver, then an Armijo backtracking
+(the actuation limits ``h(u) >= 0``) with a warm-started proxsuite dense solver (``planners.qp``), then an Armijo backtracking
 line search on the exact cost. Iterates stay feasible: the warm start is first made feasible by a
 saturating rollout, and the feasible set is convex. If the initial state already violates a state bound
 (noise), that bound is relaxed for the first stages to what the rate limits can reach.
@@ -18,12 +18,12 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
-import proxsuite
 
 from planners.cost import N_RES, W_QDV, W_QJ, RacingCost, StageContext
 from planners.dynamics import NU, NX, ActuationLimits, PointMassModel
 from planners.plan import PlanStatus
 from planners.planner_config import SQPSettings
+from planners.qp import DenseQP
 
 #: Residual rows (planners.cost.stage_terms) that depend on the states; rows 4-7 are sqrt(q) * u.
 _STATE_RESIDUALS = np.array([0, 1, 2, 3, 8, 9])
@@ -60,16 +60,10 @@ class GaussNewtonSQP:
         dt = model.dt
         self._rate = np.array([limits.jerk_max * dt] * 3 + [limits.dv_theta_max * dt])
         n = k * NU
-        self._qp = proxsuite.proxqp.dense.QP(n, 0, len(rows), True)
-        self._qp.settings.eps_abs = settings.qp_eps_abs
-        self._qp.settings.eps_rel = 0.0
-        self._qp.settings.verbose = False
-        self._qp_initialised = False
+        self._qp = DenseQP(n, self._c, settings.qp_eps_abs)
+        self._ulb_all, self._uub_all = np.tile(self._ulb, k), np.tile(self._uub, k)
         self._stage = np.arange(k)
         self._diag = np.diag_indices(n)
-        self._input_curvature = np.zeros(n)
-        self.stats_unconstrained = 0
-        self.stats_qp = 0
 
     # ------------------------------------------------------------------ constraints
     def state_bounds(self, x0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -114,22 +108,10 @@ class GaussNewtonSQP:
         if not np.isfinite(cost):
             return SQPResult(us, self._with_x0(x0, xs), cost, 0, PlanStatus.FAILED, "cost is not finite")
         lb, ub = self.state_bounds(x0)
-        q_input = np.empty((self.k, NU))
-        q_input[:, :3] = ctx.weights[:, W_QJ, None]
-        q_input[:, 3] = ctx.weights[:, W_QDV]
-        self._input_curvature = 2.0 * q_input.ravel() + s.regularisation
         status, message = PlanStatus.MAX_ITER, ""
         iterations = 0
         for iterations in range(1, max_iterations + 1):
-            r, r_x, r_u, l_x = self.cost.gauss_newton(xs, us, ctx)
-            jac = np.matmul(r_x, self._su3)  # (K, 10, 4K): d r_k / d U through the states
-            jac.reshape(self.k, N_RES, self.k, NU)[self._stage, :, self._stage, :] += r_u
-            grad = 2.0 * (jac.reshape(-1, self.k * NU).T @ r.ravel()) + self.su.T @ l_x.ravel()
-            # The input-regularisation residuals are linear in u alone: their J^T J is a constant diagonal,
-            # added directly instead of through the dense product of the other residual rows.
-            state_rows = jac[:, _STATE_RESIDUALS, :].reshape(-1, self.k * NU)
-            hess = 2.0 * (state_rows.T @ state_rows)
-            hess[self._diag] += self._input_curvature
+            grad, hess = self.linearise(xs, us, ctx)
             c_now = xs[:, self._idx]
             step = self._qp_step(hess, grad, us, (lb - c_now).ravel(), (ub - c_now).ravel())
             if step is None:
@@ -167,35 +149,27 @@ class GaussNewtonSQP:
                 break
         return SQPResult(us, self._with_x0(x0, xs), cost, iterations, status, message)
 
+    def linearise(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient (4K,) of the cost in ``U`` at ``(xs = x[1..K], us)`` and its regularised Gauss-Newton
+        Hessian ``2 J^T J + rho I`` (4K, 4K), ``J`` the residuals' Jacobian through the condensed dynamics."""
+        r, r_x, r_u, l_x = self.cost.gauss_newton(xs, us, ctx)
+        jac = np.matmul(r_x, self._su3)  # (K, 10, 4K): d r_k / d U through the states
+        jac.reshape(self.k, N_RES, self.k, NU)[self._stage, :, self._stage, :] += r_u
+        grad = 2.0 * (jac.reshape(-1, self.k * NU).T @ r.ravel()) + self.su.T @ l_x.ravel()
+        # The input-regularisation residuals are sqrt(q) u: their J^T J is a constant diagonal, added directly
+        # instead of through the dense product of the state-dependent residual rows.
+        state_rows = jac[:, _STATE_RESIDUALS, :].reshape(-1, self.k * NU)
+        hess = 2.0 * (state_rows.T @ state_rows)
+        q_input = np.empty((self.k, NU))
+        q_input[:, :3] = ctx.weights[:, W_QJ, None]
+        q_input[:, 3] = ctx.weights[:, W_QDV]
+        hess[self._diag] += 2.0 * q_input.ravel() + self.settings.regularisation
+        return grad, hess
+
     def _qp_step(self, hess, grad, us, c_lb, c_ub) -> np.ndarray | None:
-        qp = self._qp
         u = us.ravel()
-        l_box = np.tile(self._ulb, self.k) - u
-        u_box = np.tile(self._uub, self.k) - u
-        # The QP is strictly convex: if the unconstrained minimiser satisfies every bound, it is the solution.
-        try:
-            free = -np.linalg.solve(hess, grad)
-        except np.linalg.LinAlgError:
-            free = None
-        if free is not None and np.all(free >= l_box) and np.all(free <= u_box):
-            c_free = self._c @ free
-            if np.all(c_free >= c_lb) and np.all(c_free <= c_ub):
-                self.stats_unconstrained += 1
-                return free.reshape(self.k, NU)
-        self.stats_qp += 1
-        if not self._qp_initialised:
-            qp.init(hess, grad, None, None, self._c, c_lb, c_ub, l_box, u_box)
-            self._qp_initialised = True
-        else:
-            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            qp.update(H=hess, g=grad, l=c_lb, u=c_ub, l_box=l_box, u_box=u_box)
-        qp.solve()
-        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
-            return None
-        step = np.array(qp.results.x)
-        if not np.all(np.isfinite(step)):
-            return None
-        return step.reshape(self.k, NU)
+        step = self._qp.solve(grad, c_lb, c_ub, self._ulb_all - u, self._uub_all - u, h=hess)
+        return None if step is None else step.reshape(self.k, NU)
 
     @staticmethod
     def _with_x0(x0, xs):

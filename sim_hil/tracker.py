@@ -8,16 +8,16 @@ horizon and its jerk as feed-forward:
     s.t.   jerk box, acceleration box (the planner's actuation limits)
 
 condensed in ``U``; the Hessian is constant, so each step only updates the gradient and bounds of a
-warm-started proxsuite QP.
+warm-started QP (``planners.qp``), and most steps are answered by the unconstrained minimiser.
 """
 
 from __future__ import annotations
 
 import numpy as np
-import proxsuite
 
 from planners.dynamics import ActuationLimits, zoh
 from planners.plan import Plan
+from planners.qp import DenseQP
 from sim_hil.world_config import TrackerSettings
 
 NXT = 9   # p, v, a
@@ -57,13 +57,8 @@ class LinearMPCTracker:
         self._aub = np.array([limits.accel_xy_max, limits.accel_xy_max, limits.accel_z_max])
         self._rate = limits.jerk_max * settings.dt_s
         self._jmax = limits.jerk_max
-        self._qp = proxsuite.proxqp.dense.QP(n * NUT, 0, len(acc_rows), True)
-        self._qp.settings.eps_abs = 1e-6
-        self._qp.settings.verbose = False
-        self._hess = hess
-        self._hess_inv = np.linalg.inv(hess)  # constant: factorised once
+        self._qp = DenseQP(n * NUT, self._c, eps_abs=1e-6, constant_hessian=hess)
         self._box = np.full(n * NUT, self._jmax)
-        self._initialised = False
         self._times = settings.dt_s * np.arange(n + 1)
 
     def command(self, x: np.ndarray, plan: Plan, t: float) -> np.ndarray:
@@ -78,22 +73,8 @@ class LinearMPCTracker:
         steps = np.arange(1, self.n + 1)[:, None] * self._rate
         lb = (np.minimum(self._alb, a0 + steps) - free[:, 6:9]).ravel()
         ub = (np.maximum(self._aub, a0 - steps) - free[:, 6:9]).ravel()
-        box = self._box
-        # Strictly convex QP: the unconstrained minimiser is the answer whenever it satisfies the bounds.
-        free = -(self._hess_inv @ grad)
-        if np.all(np.abs(free) <= box):
-            acc = self._c @ free
-            if np.all(acc >= lb) and np.all(acc <= ub):
-                return free[:NUT].copy()
-        qp = self._qp
-        if not self._initialised:
-            qp.init(self._hess, grad, None, None, self._c, lb, ub, -box, box)
-            self._initialised = True
-        else:
-            qp.settings.initial_guess = proxsuite.proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
-            qp.update(g=grad, l=lb, u=ub)
-        qp.solve()
-        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+        jerks = self._qp.solve(grad, lb, ub, -self._box, self._box)
+        if jerks is None:
             # Never leave the drone without a command: fall back to the plan's own jerk, saturated.
             return np.clip(j_ref[0], -self._jmax, self._jmax)
-        return np.array(qp.results.x[:NUT])
+        return jerks[:NUT]

@@ -1,0 +1,166 @@
+"""One small dense QP, solved again and again, exactly and deterministically:
+
+    min_x 1/2 x^T H x + g^T x   s.t.  l <= C x <= u,   lb <= x <= ub        (H positive definite)
+
+The planners solve thousands of these per race (the SQP's steps, the tracker's commands), usually with no or a
+handful of active bounds. :class:`DenseQP` solves them with a primal-dual **active-set** method, warm-started
+from the previous solve's active set:
+
+* with working set ``W`` (rows of ``A = [I; C]`` held at one of their bounds ``b_W``) the equality-constrained
+  problem is solved through the Cholesky factor of ``H``: ``Y = L^-1 A_W^T`` (triangular solves), multipliers
+  ``lambda = -(Y^T Y)^-1 (b_W + Y^T L^-1 g)``, ``x = -L^-T (L^-1 g + Y lambda)``;
+* then the most violated bound is added, or (first) a bound whose multiplier has the wrong sign is dropped,
+  one change at a time, until the KKT conditions hold. An empty working set is the unconstrained minimiser.
+
+The answer is the exact solution of the QP (to rounding), and the same inputs give bit-identical outputs: the
+race's reproducibility rests on that. (proxsuite's dense solver, used before, is iterative, answers to a
+tolerance, and gave answers differing in the 10th digit for identical inputs depending on earlier calls and
+memory alignment.) If the active-set iteration does not settle (degenerate, dependent bounds), proxsuite
+solves the QP and its active set is polished by one more exact solve.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import proxsuite
+from scipy.linalg import lapack
+
+_FEAS_TOL = 1e-9   # bound violation accepted, relative to max(1, |bound|)
+_DUAL_TOL = 1e-10  # multiplier of the wrong sign accepted
+
+
+def aligned_empty(shape, align: int = 64) -> np.ndarray:
+    """A float64 array whose data starts at a multiple of ``align`` bytes."""
+    count = int(np.prod(shape))
+    raw = np.empty(count * 8 + align, dtype=np.uint8)
+    offset = (-raw.ctypes.data) % align
+    return raw[offset:offset + count * 8].view(np.float64).reshape(shape)
+
+
+class DenseQP:
+    """Repeated solves of QPs of one shape: ``n`` variables, general rows ``C`` (m, n), a box on every variable."""
+
+    def __init__(self, n: int, c: np.ndarray, eps_abs: float = 1e-7, constant_hessian: np.ndarray | None = None,
+                 max_changes: int | None = None):
+        self.n, self.m = n, c.shape[0]
+        self._a = np.vstack([np.eye(n), np.asarray(c, dtype=float)])  # all constraint rows
+        self._c = aligned_empty(c.shape)
+        self._c[...] = c
+        self.eps_abs = eps_abs
+        self.max_changes = max_changes if max_changes is not None else 4 * n
+        self._working: list[tuple[int, int]] = []  # (row, side): side +1 upper bound, -1 lower bound
+        self._linv_const = self._factor(constant_hessian) if constant_hessian is not None else None
+        self._h_const = None if constant_hessian is None else np.array(constant_hessian, dtype=float)
+        self._fallback = None
+        self.changes = 0
+        self.fallbacks = 0
+
+    @staticmethod
+    def _factor(h: np.ndarray) -> np.ndarray | None:
+        """The Cholesky factor L (H = L L^T), or None if H is not positive definite."""
+        chol, info = lapack.dpotrf(np.asarray(h, dtype=float), lower=1, clean=1)
+        return chol if info == 0 else None
+
+    @staticmethod
+    def _forward(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """L^-1 b."""
+        return lapack.dtrtrs(chol, b, lower=1)[0]
+
+    @staticmethod
+    def _backward(chol: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """L^-T b."""
+        return lapack.dtrtrs(chol, b, lower=1, trans=1)[0]
+
+    def solve(self, g: np.ndarray, l: np.ndarray, u: np.ndarray, lb: np.ndarray, ub: np.ndarray,
+              h: np.ndarray | None = None) -> np.ndarray | None:
+        """The minimiser (a fresh array), or None when the QP cannot be solved (infeasible, H not PD).
+
+        ``h`` is required unless the Hessian was given as constant.
+        """
+        if h is None and self._linv_const is None:
+            raise ValueError("this QP needs a Hessian on every solve")
+        linv = self._linv_const if h is None else self._factor(h)
+        if linv is None:
+            return None
+        lo = np.concatenate([lb, l])
+        hi = np.concatenate([ub, u])
+        if np.any(lo > hi):
+            return None  # an empty interval: infeasible
+        q = self._forward(linv, g)
+        x = self._active_set(linv, q, lo, hi)
+        if x is not None:
+            return x
+        self.fallbacks += 1
+        return self._with_proxsuite(self._h_const if h is None else h, g, lo, hi, linv, q)
+
+    # ------------------------------------------------------------------ active set
+    def _equality_solve(self, linv, q, working, lo, hi):
+        if not working:
+            return -self._backward(linv, q), np.zeros(0)
+        rows = np.fromiter((r for r, _ in working), dtype=np.int64, count=len(working))
+        sides = np.fromiter((s for _, s in working), dtype=np.int64, count=len(working))
+        b = np.where(sides > 0, hi[rows], lo[rows])
+        y = self._forward(linv, np.ascontiguousarray(self._a[rows].T))
+        s = y.T @ y
+        try:
+            lam = -np.linalg.solve(s, b + y.T @ q)
+        except np.linalg.LinAlgError:
+            return None, None
+        if not np.all(np.isfinite(lam)):
+            return None, None
+        return -self._backward(linv, q + y @ lam), lam
+
+    def _active_set(self, linv, q, lo, hi) -> np.ndarray | None:
+        working = [(r, s) for r, s in self._working if np.isfinite(hi[r] if s > 0 else lo[r])]
+        tol = _FEAS_TOL * np.maximum(1.0, np.maximum(np.abs(np.where(np.isfinite(lo), lo, 0.0)),
+                                                    np.abs(np.where(np.isfinite(hi), hi, 0.0))))
+        for _ in range(self.max_changes):
+            x, lam = self._equality_solve(linv, q, working, lo, hi)
+            if x is None:
+                return None
+            # Drop first: a bound pulling the wrong way (its multiplier has the wrong sign).
+            if len(lam):
+                wrong = lam * np.fromiter((s for _, s in working), dtype=float, count=len(working))
+                k = int(np.argmin(wrong))
+                if wrong[k] < -_DUAL_TOL * max(1.0, float(np.max(np.abs(lam)))):
+                    working.pop(k)
+                    self.changes += 1
+                    continue
+            ax = self._a @ x
+            below = lo - ax
+            above = ax - hi
+            viol = np.maximum(below, above)
+            if working:
+                viol[[r for r, _ in working]] = -np.inf
+            r = int(np.argmax(viol))
+            if viol[r] <= tol[r]:
+                self._working = working
+                return x
+            working.append((r, 1 if above[r] > below[r] else -1))
+            self.changes += 1
+        return None
+
+    # ------------------------------------------------------------------ fallback
+    def _with_proxsuite(self, h, g, lo, hi, linv, q) -> np.ndarray | None:
+        n, m = self.n, self.m
+        if self._fallback is None:
+            self._fallback = proxsuite.proxqp.dense.QP(n, 0, m, True)
+            self._fallback.settings.eps_abs = self.eps_abs
+            self._fallback.settings.eps_rel = 0.0
+            self._fallback.settings.verbose = False
+            self._fallback.settings.max_iter = 20_000  # an infeasible problem must fail fast, not spin
+        qp = self._fallback
+        qp.init(np.asarray(h, dtype=float), g, None, None, self._c, lo[n:], hi[n:], lo[:n], hi[:n])
+        qp.solve()
+        if qp.results.info.status != proxsuite.proxqp.QPSolverOutput.PROXQP_SOLVED:
+            return None
+        x = np.array(qp.results.x)
+        if not np.all(np.isfinite(x)):
+            return None
+        # Polish: the active set proxsuite found, solved exactly (keeps the answer exact where it is regular).
+        z = np.concatenate([np.array(qp.results.z)[m:], np.array(qp.results.z)[:m]])
+        threshold = 1e-7 * max(1.0, float(np.max(np.abs(z))))
+        working = [(int(r), 1 if z[r] > 0 else -1) for r in np.flatnonzero(np.abs(z) > threshold)]
+        self._working = working
+        polished = self._active_set(linv, q, lo, hi)
+        return polished if polished is not None else x

@@ -1,0 +1,180 @@
+"""The contouring MPC: its Gauss-Newton SQP against IPOPT on the same problem, limits, warm start, fallback,
+and the two opponent predictions."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from planners.dynamics import NX
+from planners.mpc import ContouringMPC, SinglePlayerProblem, constant_velocity_prediction
+from planners.mpc_reference import solve_with_ipopt
+from planners.plan import Observation, PlanStatus, PlayerState
+from planners.planner_config import load_planner_config
+from planners.registry import PlannerContext, make_planner, planner_names
+from planners.rules import load_rules
+from planners.track import load_track
+
+
+@pytest.fixture(scope="module")
+def problem():
+    return SinglePlayerProblem(load_track("lemniscate"), load_rules("high"), load_planner_config())
+
+
+def _random_state(track, rng):
+    s0 = rng.uniform(0, track.length)
+    x0 = np.zeros(NX)
+    x0[0:3] = track.position(s0) + rng.normal(scale=0.2, size=3)
+    x0[3:6] = rng.uniform(0.5, 2.5) * track.tangent(s0) + rng.normal(scale=0.2, size=3)
+    x0[6:9] = rng.normal(scale=1.0, size=3)
+    x0[9] = track.project(x0[0:3], s0)
+    x0[10] = max(0.0, x0[3:6] @ track.tangent(x0[9]))
+    return x0
+
+
+def _solve_tight(problem, x0, ctx):
+    sqp = problem.sqp
+    original = sqp.settings
+    sqp.settings = replace(original, step_tolerance=1e-10, cost_tolerance=1e-14, line_search_steps=40)
+    try:
+        return sqp.solve(x0, np.zeros((20, 4)), ctx, max_iterations=500, time_budget_s=30.0)
+    finally:
+        sqp.settings = original
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sqp_reaches_the_ipopt_optimum_without_opponent(problem, seed):
+    """Without the (nonconvex) collision term the problem has one optimum: both solvers must find it."""
+    rng = np.random.default_rng(seed)
+    x0 = _random_state(problem.track, rng)
+    ctx = problem.cost.context(x0[9] + 2.0 * problem.times, np.tile([0, 0, 1e3], (20, 1)), attacker=True,
+                               v_max=2.75, r_col=0.5)
+    ours = _solve_tight(problem, x0, ctx)
+    ref = solve_with_ipopt(problem.sqp, x0, np.zeros((20, 4)), ctx)
+    assert ref.status == "Solve_Succeeded" and ours.status is PlanStatus.OK
+    assert ours.cost == pytest.approx(ref.cost, rel=1e-8, abs=1e-8)
+    assert np.max(np.abs(ours.xs[:, 0:3] - ref.xs[:, 0:3])) < 1e-4
+    assert np.all(problem.limits.h(ours.xs[1:], ours.us) >= -1e-7)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sqp_solution_is_a_local_optimum_for_ipopt_with_an_opponent(problem, seed):
+    """With an opponent close ahead the collision term makes the problem nonconvex, and the two solvers may
+    settle in different local optima from the same guess; IPOPT started at the SQP's answer must find no
+    better point nearby (it satisfies the KKT conditions)."""
+    rng = np.random.default_rng(100 + seed)
+    track = problem.track
+    x0 = _random_state(track, rng)
+    p_opp = track.position(x0[9] + 0.8 + 2.0 * problem.times) + np.array([0.05, -0.05, 0.0])
+    ctx = problem.cost.context(x0[9] + 2.0 * problem.times, p_opp, attacker=True, v_max=2.75, r_col=0.5)
+    ours = _solve_tight(problem, x0, ctx)
+    assert ours.status is PlanStatus.OK
+    check = solve_with_ipopt(problem.sqp, x0, ours.us, ctx)
+    assert check.status == "Solve_Succeeded"
+    assert check.cost == pytest.approx(ours.cost, rel=1e-8, abs=1e-8)
+    assert np.max(np.abs(check.xs[:, 0:3] - ours.xs[:, 0:3])) < 1e-4
+    # the collision penalty is really in play
+    gaps = np.linalg.norm(ours.xs[1:, 0:3] - p_opp, axis=1)
+    assert gaps.min() < 1.0
+
+
+def test_default_tolerances_are_close_to_the_optimum(problem):
+    rng = np.random.default_rng(42)
+    gaps = []
+    for _ in range(4):
+        x0 = _random_state(problem.track, rng)
+        p_opp = np.tile([0.0, 0.0, 1e3], (20, 1))
+        ctx = problem.cost.context(x0[9] + 2.0 * problem.times, p_opp, attacker=False, v_max=1.75, r_col=0.5)
+        ours = problem.sqp.solve(x0, np.zeros((20, 4)), ctx, max_iterations=40)
+        ref = solve_with_ipopt(problem.sqp, x0, np.zeros((20, 4)), ctx)
+        gaps.append((ours.cost - ref.cost) / abs(ref.cost))
+    # The default stop (predicted decrease under 0.1 % of the cost) lands within 0.5 % of the optimum.
+    assert max(gaps) < 5e-3 and min(gaps) > -1e-9
+
+
+def test_initial_acceleration_outside_the_box_is_recovered_at_the_jerk_limit(problem):
+    track = problem.track
+    x0 = np.zeros(NX)
+    x0[0:3] = track.position(1.0)
+    x0[3:6] = 1.0 * track.tangent(1.0)
+    x0[6:9] = [9.5, 0.0, -8.0]  # beyond |a_x| <= 8 and a_z >= -7
+    x0[9], x0[10] = 1.0, 1.0
+    ctx = problem.cost.context(1.0 + problem.times, np.tile([0, 0, 1e3], (20, 1)), attacker=False, v_max=1.75,
+                               r_col=0.5)
+    res = problem.sqp.solve(x0, np.zeros((20, 4)), ctx, max_iterations=40)
+    assert res.status.has_new_plan
+    lb, ub = problem.sqp.state_bounds(x0)
+    c = res.xs[1:, problem.sqp._idx]
+    assert np.all(c >= lb - 1e-7) and np.all(c <= ub + 1e-7)
+    assert res.xs[-1, 6] <= 8.0 + 1e-7 and res.xs[-1, 8] >= -7.0 - 1e-7  # back inside within the horizon
+
+
+def _obs(track, t, s_ego, s_opp, attacker=0, speed=2.0):
+    def player(s):
+        return PlayerState(track.position(s), speed * track.tangent(s), np.zeros(3), s)
+
+    return Observation(t, 0, (player(s_ego), player(s_opp)), attacker)
+
+
+def test_warm_start_saves_iterations_and_plans_respect_the_limits():
+    track, rules, cfg = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    cfg = replace(cfg, sqp=replace(cfg.sqp, time_budget_s=10.0))  # no timing in a test's verdict
+    mpc = ContouringMPC(track, rules, cfg, "cvel")
+    first = mpc.plan(_obs(track, 0.0, 1.0, 4.0))
+    assert first.status.has_new_plan
+    # Advance along the first plan by one replanning period and plan again.
+    x = first.sample(0.05)
+    obs = Observation(0.05, 0, (PlayerState(x[0:3], x[3:6], x[6:9], track.project(x[0:3], 1.0)),
+                                _obs(track, 0.05, 1.0, 4.1).players[1]), 0)
+    second = mpc.plan(obs)
+    assert second.status.has_new_plan
+    assert second.iterations < first.iterations
+    assert np.all(mpc.ego.limits.h(second.states[1:], second.inputs) >= -1e-7)
+
+
+def test_a_failed_solve_falls_back_to_the_previous_plan_and_says_so(monkeypatch):
+    track, rules, cfg = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    mpc = ContouringMPC(track, rules, cfg, "cvel")
+    good = mpc.plan(_obs(track, 0.0, 1.0, 4.0))
+    monkeypatch.setattr(mpc.ego.sqp, "_qp_step", lambda *a, **k: None)
+    bad = mpc.plan(_obs(track, 0.05, 1.1, 4.1))
+    assert bad.status is PlanStatus.FALLBACK and "QP" in bad.message
+    assert bad.t0 == good.t0 and np.array_equal(bad.states, good.states)
+    late = mpc.plan(_obs(track, good.t_end + 0.1, 1.1, 4.1))  # the previous plan has run out
+    assert late.status is PlanStatus.FAILED
+
+    def boom(*a, **k):
+        raise RuntimeError("solver exploded")
+
+    fresh = ContouringMPC(track, rules, cfg, "cvel")
+    monkeypatch.setattr(fresh.ego.sqp, "solve", boom)
+    out = fresh.plan(_obs(track, 0.0, 1.0, 4.0))  # must not raise
+    assert out.status is PlanStatus.FAILED and "exploded" in out.message
+
+
+def test_cvel_predicts_constant_velocity_and_sopt_the_opponents_own_optimum():
+    track, rules, cfg = load_track("trefoil"), load_rules("high"), load_planner_config()
+    obs = _obs(track, 0.0, 2.0, 3.5, attacker=0, speed=1.5)
+    cvel = ContouringMPC(track, rules, cfg, "cvel")
+    plan = cvel.plan(obs)
+    opp = obs.players[1]
+    times = 0.1 * np.arange(21)
+    np.testing.assert_allclose(plan.opponent[:, 0:3], opp.p + times[:, None] * opp.v, atol=1e-12)
+    sopt = ContouringMPC(track, rules, cfg, "sopt")
+    plan = sopt.plan(obs)
+    # Independently: the opponent (the defender) solving its own problem, no collision term, defender speed.
+    own = SinglePlayerProblem(track, rules, cfg)
+    x_opp = own.state_of(opp)
+    res = own.solve(0.0, x_opp, np.tile([0, 0, 1e3], (20, 1)), attacker=False, collision=False, v_theta_opp=0.0)
+    np.testing.assert_allclose(plan.opponent, res.xs, atol=1e-9)
+    assert constant_velocity_prediction(x_opp, times[1:]).shape == (21, NX)
+
+
+def test_registry_builds_both_mpcs_and_rejects_unknown_names():
+    ctx = PlannerContext(load_track("lemniscate"), load_rules("low"), load_planner_config())
+    assert {"mpc_cvel", "mpc_sopt"} <= set(planner_names())
+    assert make_planner("mpc_sopt", ctx).name == "mpc_sopt"
+    with pytest.raises(KeyError, match="known planners"):
+        make_planner("teleport", ctx)

@@ -1,0 +1,99 @@
+"""The active-set QP: exact against proxsuite at tight tolerance and against the KKT conditions; bit-identical
+answers for identical inputs (what a seeded race's reproducibility rests on)."""
+
+from __future__ import annotations
+
+import numpy as np
+import proxsuite
+import pytest
+
+from planners.qp import DenseQP
+
+
+def _random_qp(rng, n=24, m=18, active_scale=1.0):
+    a = rng.normal(size=(n, n))
+    h = a @ a.T + 0.5 * np.eye(n)
+    g = rng.normal(size=n) * 5
+    c = rng.normal(size=(m, n))
+    inside = 0.1 * rng.normal(size=n)  # a feasible point: every problem has a solution
+    centre = c @ inside
+    l_, u_ = centre - active_scale * rng.uniform(0.1, 1.0, m), centre + active_scale * rng.uniform(0.1, 1.0, m)
+    lb, ub = inside - active_scale * rng.uniform(0.2, 1.0, n), inside + active_scale * rng.uniform(0.2, 1.0, n)
+    return h, g, c, l_, u_, lb, ub
+
+
+def _kkt_residual(h, g, c, l_, u_, lb, ub, x):
+    """Max violation of primal feasibility, and of stationarity with sign-correct multipliers found by NNLS."""
+    from scipy.optimize import lsq_linear
+
+    n = len(x)
+    a = np.vstack([np.eye(n), c])
+    lo, hi = np.concatenate([lb, l_]), np.concatenate([ub, u_])
+    ax = a @ x
+    primal = max(np.max(lo - ax), np.max(ax - hi), 0.0)
+    tol = 1e-7
+    at_hi, at_lo = np.abs(ax - hi) < tol, np.abs(ax - lo) < tol
+    cols = np.vstack([a[at_hi], -a[at_lo]]).T  # grad f + sum(mu_hi a) - sum(mu_lo a) = 0, mu >= 0
+    grad = h @ x + g
+    if cols.shape[1] == 0:
+        return primal, float(np.max(np.abs(grad)))
+    mu = lsq_linear(cols, -grad, bounds=(0, np.inf), tol=1e-12).x
+    return primal, float(np.max(np.abs(grad + cols @ mu)))
+
+
+@pytest.mark.parametrize("seed", range(30))
+def test_active_set_solution_is_exact(seed):
+    rng = np.random.default_rng(seed)
+    h, g, c, l_, u_, lb, ub = _random_qp(rng, active_scale=[0.05, 0.3, 3.0][seed % 3])
+    qp = DenseQP(len(g), c)
+    x = qp.solve(g, l_, u_, lb, ub, h=h)
+    assert x is not None
+    primal, stationarity = _kkt_residual(h, g, c, l_, u_, lb, ub, x)
+    assert primal < 1e-9 and stationarity < 1e-7
+    ref = proxsuite.proxqp.dense.QP(len(g), 0, len(l_), True)
+    ref.settings.eps_abs, ref.settings.eps_rel = 1e-11, 0.0
+    ref.init(h, g, None, None, c, l_, u_, lb, ub)
+    ref.solve()
+    f = lambda z: 0.5 * z @ h @ z + g @ z  # noqa: E731
+    assert f(x) == pytest.approx(f(np.array(ref.results.x)), rel=1e-8, abs=1e-8)
+
+
+def test_warm_started_sequence_and_bit_identical_answers():
+    rng = np.random.default_rng(5)
+    h, g, c, l_, u_, lb, ub = _random_qp(rng, n=40, m=30, active_scale=0.3)
+    sequence = [(g + 0.1 * rng.normal(size=40), l_, u_, lb, ub, h + 0.01 * np.eye(40) * k) for k in range(20)]
+    first, second = DenseQP(40, c), DenseQP(40, c)
+    other = DenseQP(40, c)
+    out1, out2 = [], []
+    for args in sequence:
+        out1.append(first.solve(*args[:5], h=args[5]))
+        other.solve(*_random_qp(rng, n=40, m=30)[1:2], l_, u_, lb, ub, h=h)  # interleaved, unrelated use
+    for args in sequence:
+        out2.append(second.solve(*args[:5], h=args[5]))
+    for a, b in zip(out1, out2, strict=True):
+        assert np.array_equal(a, b)
+    assert first.fallbacks == 0
+
+
+def test_constant_hessian_shortcut_and_infeasible_problem():
+    rng = np.random.default_rng(8)
+    h, g, c, l_, u_, lb, ub = _random_qp(rng, n=10, m=6, active_scale=100.0)
+    qp = DenseQP(10, c, constant_hessian=h)
+    np.testing.assert_allclose(qp.solve(g, l_, u_, lb, ub), -np.linalg.solve(h, g), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError):
+        DenseQP(10, c).solve(g, l_, u_, lb, ub)
+    # an empty box: no solution
+    assert DenseQP(10, c).solve(g, l_, u_, np.ones(10), -np.ones(10), h=h) is None
+    # not positive definite
+    assert DenseQP(10, c).solve(g, l_, u_, lb, ub, h=-h) is None
+
+
+def test_dependent_bounds_are_handled():
+    """A general row equal to a box row (linearly dependent when both are active) still gives the optimum."""
+    n = 6
+    h = np.eye(n)
+    g = -10.0 * np.ones(n)  # pulls every variable up to its bounds
+    c = np.vstack([np.eye(n)[0], np.eye(n)[0] + np.eye(n)[1]])
+    qp = DenseQP(n, c)
+    x = qp.solve(g, np.array([-5.0, -5.0]), np.array([1.0, 2.0]), -np.ones(n), np.ones(n), h=h)
+    np.testing.assert_allclose(x, np.ones(n), atol=1e-9)
