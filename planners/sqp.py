@@ -6,8 +6,8 @@ iterate; the step solves the convex QP
 
     min_d  1/2 d^T (2 J^T J + rho I) d + g^T d   s.t.  u_lb <= U + d <= u_ub,  x_lb <= X + Su d <= x_ub
 
-(the actuation limits ``h(u) >= 0``) with a warm-started proxsuite dense solver (``planners.qp``), then an Armijo backtracking
-line search on the exact cost. Iterates stay feasible: the warm start is first made feasible by a
+(the actuation limits ``h(u) >= 0``) with the exact active-set solver of ``planners.qp``, warm-started, then an
+Armijo backtracking line search on the exact cost. Iterates stay feasible: the warm start is first made feasible by a
 saturating rollout, and the feasible set is convex. If the initial state already violates a state bound
 (noise), that bound is relaxed for the first stages to what the rate limits can reach.
 """

@@ -102,7 +102,7 @@ def test_gradient_matches_finite_differences_and_hessian_matches_dense_gauss_new
     rng = np.random.default_rng(11)
     s0 = 2.0
     x0 = np.zeros(NX)
-    x0[0:3] = track.position(s0) + [0.1, -0.2, 0.05]
+    x0[0:3] = track.position(s0) + np.array([0.1, -0.2, 0.05])
     x0[3:6] = 2.5 * track.tangent(s0)
     x0[9], x0[10] = s0, 2.4
     us = rng.normal(scale=8.0, size=(20, 4))

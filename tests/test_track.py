@@ -153,7 +153,7 @@ def test_load_by_name_and_by_path(tmp_path):
     by_path = load_track(str(path))
     assert by_path.name == "oval" and by_path.source == str(path)
     assert load_track("lemniscate").name == "lemniscate"
-    with pytest.raises(FileNotFoundError, match="shipped: .*lemniscate"):
+    with pytest.raises(FileNotFoundError, match=r"shipped: .*lemniscate"):
         load_track("no_such_track")
 
 
