@@ -26,8 +26,8 @@ from threadpoolctl import threadpool_limits  # noqa: E402
 
 from groundstation.outputs import percentiles_ms, write_json_atomic  # noqa: E402
 from groundstation.race import RaceLog, RaceSetup, run_race  # noqa: E402
-from planners.mpc import SinglePlayerProblem, constant_velocity_prediction  # noqa: E402
-from planners.mpc_reference import solve_with_ipopt  # noqa: E402
+from planners.mpc import constant_velocity_prediction  # noqa: E402
+from planners.mpc_reference import IpoptReference  # noqa: E402
 from planners.plan import Observation, PlanStatus, PlayerState  # noqa: E402
 from planners.planner_config import load_planner_config  # noqa: E402
 from planners.registry import PlannerContext, make_planner  # noqa: E402
@@ -63,27 +63,32 @@ def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict
 
 
 def bench_ipopt(ctx: PlannerContext, obs_seq, samples: int, rng: np.random.Generator) -> dict:
-    """IPOPT on the attacker's mpc_cvel problem at ``samples`` recorded states."""
-    problem = SinglePlayerProblem(ctx.track, ctx.rules, ctx.config)
-    picks = rng.choice(len(obs_seq), size=min(samples, len(obs_seq)), replace=False)
+    """IPOPT (tolerance 1e-6; the track's local cubics fixed at the guess, as in one SQP iteration) on the
+    attacker's mpc_cvel problem at ``samples`` of the recorded states, warm-started exactly as the SQP is there:
+    an mpc_cvel planner flies the whole sequence, and at the sampled states IPOPT gets its warm start first."""
+    mpc = make_planner("mpc_cvel", ctx)
+    mpc.reset()
+    problem = mpc.ego
+    reference = IpoptReference(problem.sqp, tol=1e-6)  # built once, outside the timing
+    picks = set(rng.choice(len(obs_seq), size=min(samples, len(obs_seq)), replace=False).tolist())
     times = []
-    for idx in sorted(picks):
-        t, states, attacker = obs_seq[idx]
-        x0 = problem.state_of(states[attacker])
-        if len(states) > 1:
-            p_opp = constant_velocity_prediction(problem.state_of(states[1 - attacker]), problem.times)[1:, 0:3]
-        else:
-            p_opp = np.tile([0.0, 0.0, 1e3], (problem.model.horizon, 1))
-        us0, _ = problem.warm_start(t, x0)
-        theta = problem.sqp.rollout(x0, problem.sqp.make_feasible(x0, us0))[:, 9]
-        cctx = problem.cost.context(theta, p_opp, attacker=True,
-                                    v_max=ctx.config.planned_speed(ctx.rules, True),
-                                    r_col=ctx.config.planned_collision_radius(ctx.rules))
-        w0 = time.perf_counter()
-        ref = solve_with_ipopt(problem.sqp, x0, us0, cctx, tol=1e-8, max_recentrings=3)
-        times.append(time.perf_counter() - w0)
-        problem.last = None
-        del ref
+    for idx, (t, states, attacker) in enumerate(obs_seq):
+        obs = Observation(t, attacker, states, attacker)
+        if idx in picks:
+            x0 = problem.state_of(states[attacker])
+            if len(states) > 1:
+                p_opp = constant_velocity_prediction(problem.state_of(states[1 - attacker]), problem.times)[1:, 0:3]
+            else:
+                p_opp = np.tile([0.0, 0.0, 1e3], (problem.model.horizon, 1))
+            us0, _ = problem.warm_start(t, x0)
+            theta = problem.sqp.rollout(x0, problem.sqp.make_feasible(x0, us0))[:, 9]
+            cctx = problem.cost.context(theta, p_opp, attacker=len(states) > 1,
+                                        v_max=ctx.config.planned_speed(ctx.rules, True),
+                                        r_col=ctx.config.planned_collision_radius(ctx.rules))
+            w0 = time.perf_counter()
+            reference.solve(x0, us0, cctx, max_recentrings=1)
+            times.append(time.perf_counter() - w0)
+        mpc.plan(obs)
     return {"planner": "ipopt_reference", "solves": len(times), "solve_time_ms": percentiles_ms(times),
             "mean_iterations": float("nan"), "failures": 0}
 
