@@ -20,6 +20,8 @@ cost:                     # paper Eq. 4
   mu: 5.0               # progress reward: high enough that overtaking beats following
   q_col: 3000.0
   q_vel: 100.0
+  collision_smoothing_m: 0.03   # Omega, Psi are squares made C2 at zero over these widths (planners.cost)
+  speed_smoothing_m2_s2: 0.2
 margins:
   collision_m: 0.15       # plan with r_col + 0.15 m
   speed_mps: 0.25         # plan 0.25 m/s under the role's limit
@@ -32,3 +34,11 @@ sqp:
   regularisation: 1.0e-6
   line_search_steps: 8
   qp_eps_abs: 1.0e-7
+mpg:                      # the model predictive game (planners.mpg)
+  tolerance: 1.0e-3       # natural residual of the game's MCP (gradient units: cost per m/s^3 of jerk)
+  max_iterations: 30
+  time_budget_s: 0.05
+  best_response_sweeps: 1 # the defender's problem does not involve the attacker: one sweep is exact
+  best_response_iterations: 20
+  best_response_cost_tolerance: 1.0e-5
+  multistart_distance_m: 0.3  # near the defender, try a fresh start for the attacker's best response too

@@ -130,7 +130,7 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
     n = len(setup.players)
     rng = np.random.default_rng(setup.seed)
     grid = start_grid(track, wcfg.start, rng, n, setup.swap)
-    ctx = PlannerContext(track, rules, pcfg)
+    ctx = PlannerContext(track, rules, pcfg, timed=setup.mode.kind == "async")
     planners = [make_planner(name, ctx) for name in setup.players]
     for planner in planners:
         planner.reset()

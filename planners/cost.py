@@ -6,8 +6,11 @@ the same time)::
     J^i = sum_k  q_l e_l^2 + q_c(theta) |e_c|^2                 contouring and lag error (Romero et al. 2022)
                + q_jerk |j|^2 + q_dv_theta dv_theta^2            input regularisation
                + mu (v_theta_opp - v_theta)                      progress
-               + [attacker] q_col max(0, r_col - |p - p_opp|)^2  collision penalty Omega (attacker only)
-               + q_vel max(0, |v|^2 - v_max^2)^2                 velocity-limit penalty Psi
+               + [attacker] q_col S(max(0, r_col - |p - p_opp|))    collision penalty Omega (attacker only)
+               + q_vel S(max(0, |v|^2 - v_max^2))                  velocity-limit penalty Psi
+
+The paper leaves the shapes of Omega and Psi open; ``S`` (:func:`smoothed_square`) is the square, made twice
+continuously differentiable at zero over a small width, which the game's Newton method (planners.mpg) needs.
 
 with ``e = p - p_d(theta)``, ``t = p_d'(theta) / |p_d'(theta)|``, lag ``e_l = t . e`` and contouring
 ``e_c = e - e_l t``. Everything but the progress term is a sum of squares, so the cost is written as
@@ -36,20 +39,44 @@ from planners.track import Track
 N_TRACK = 13     # theta_bar, c0(3), c1(3), c2(3), c3(3)
 N_RES = 10       # residuals per stage
 # Stage weight vector layout.
-W_QC, W_QL, W_QJ, W_QDV, W_MU, W_QCOL, W_RCOL, W_QVEL, W_VMAX, W_VTHETA_OPP = range(10)
-N_W = 10
+W_QC, W_QL, W_QJ, W_QDV, W_MU, W_QCOL, W_RCOL, W_QVEL, W_VMAX, W_VTHETA_OPP, W_DCOL, W_DVEL = range(12)
+N_W = 12
 DIST_SMOOTHING_M2 = 1e-6  # Omega uses sqrt(|p - p_opp|^2 + this): smooth at 0, m^2
+
+
+def smoothed_square(m, delta):
+    """The penalty shape of Omega and Psi: ``m^2`` made twice continuously differentiable at ``m = 0``.
+
+    ``m^3 / (3 delta)`` for ``0 <= m < delta``, ``m^2 - delta m + delta^2 / 3`` beyond (value, slope and
+    curvature agree at ``delta``). A plain ``max(0, m)^2`` has a curvature jump where a drone reaches its
+    speed limit or the collision radius, and the game's Newton method (planners.mpg) crawls along such kinks.
+    """
+    return ca.if_else(m < delta, m**3 / (3.0 * delta), m * m - delta * m + delta * delta / 3.0)
+
+
+def _smoothed_root(m, delta):
+    """``sqrt(smoothed_square(m, delta))`` with finite derivatives at ``m = 0`` (a Gauss-Newton residual)."""
+    below = m * ca.sqrt(m / (3.0 * delta) + 1e-12)
+    return ca.if_else(m < delta, below, ca.sqrt(m * m - delta * m + delta * delta / 3.0))
+
+
+def _penalty_arguments(x, p_opp, w):
+    dist = ca.sqrt(ca.sumsqr(x[0:3] - p_opp) + DIST_SMOOTHING_M2)
+    overlap = ca.fmax(0.0, w[W_RCOL] - dist)                    # m inside the planned collision radius
+    overspeed = ca.fmax(0.0, ca.sumsqr(x[3:6]) - w[W_VMAX] ** 2)  # m^2/s^2 over the planned speed
+    return overlap, overspeed
 
 
 def stage_terms(x, u, p_opp, track, w):
     """Symbolic terms of one stage: residuals ``e`` (10,), their weights ``q`` (10,) and the linear part ``l``;
-    the stage cost is ``sum(q * e**2) + l``.
+    the stage cost is ``sum(q * e**2) + l`` (the last two residuals are square roots of the smoothed penalties,
+    which :func:`stage_cost` evaluates directly).
 
     ``x`` (11) state, ``u`` (4) input, ``p_opp`` (3) opponent position, ``track`` (13) local centre line,
     ``w`` (10) weights (layout ``W_*``). Works on CasADi SX or MX. The weights stay outside any square root,
     so derivatives in every input are finite even where a weight is zero.
     """
-    p, v = x[0:3], x[3:6]
+    p = x[0:3]
     theta, v_theta = x[THETA], x[VTHETA]
     d = theta - track[0]
     c0, c1, c2, c3 = track[1:4], track[4:7], track[7:10], track[10:13]
@@ -59,19 +86,21 @@ def stage_terms(x, u, p_opp, track, w):
     err = p - p_d
     e_l = ca.dot(t, err)
     e_c = err - e_l * t
-    dist = ca.sqrt(ca.sumsqr(p - p_opp) + DIST_SMOOTHING_M2)
-    overlap = ca.fmax(0.0, w[W_RCOL] - dist)
-    overspeed = ca.fmax(0.0, ca.sumsqr(v) - w[W_VMAX] ** 2)
-    e = ca.vertcat(e_l, e_c, u[0:3], u[3], overlap, overspeed)
+    overlap, overspeed = _penalty_arguments(x, p_opp, w)
+    e = ca.vertcat(e_l, e_c, u[0:3], u[3], _smoothed_root(overlap, w[W_DCOL]), _smoothed_root(overspeed, w[W_DVEL]))
     q = ca.vertcat(w[W_QL], w[W_QC], w[W_QC], w[W_QC], w[W_QJ], w[W_QJ], w[W_QJ], w[W_QDV], w[W_QCOL], w[W_QVEL])
     lin = w[W_MU] * (w[W_VTHETA_OPP] - v_theta)
     return e, q, lin
 
 
 def stage_cost(x, u, p_opp, track, w):
-    """The stage cost of Eq. 4 (symbolic): ``sum(q * e**2) + l``."""
+    """The stage cost of Eq. 4 (symbolic): the quadratic terms of :func:`stage_terms`, the two smoothed
+    penalties evaluated directly (no square root: exact second derivatives everywhere), the progress term."""
     e, q, lin = stage_terms(x, u, p_opp, track, w)
-    return ca.dot(q, e * e) + lin
+    overlap, overspeed = _penalty_arguments(x, p_opp, w)
+    quadratic = ca.dot(q[:8], e[:8] * e[:8])
+    return (quadratic + w[W_QCOL] * smoothed_square(overlap, w[W_DCOL])
+            + w[W_QVEL] * smoothed_square(overspeed, w[W_DVEL]) + lin)
 
 
 def residual_weights(weights: np.ndarray) -> np.ndarray:
@@ -109,6 +138,28 @@ def stage_gauss_newton_function() -> ca.Function:
                        ["x", "u", "p_opp", "track", "w"], ["e", "e_x", "e_u", "l_x"])
 
 
+def stage_gradient_function() -> ca.Function:
+    """``(x, u, p_opp, track, w) -> (dJ/dx, dJ/du)`` of the stage cost: a player's KKT stationarity terms."""
+    args = stage_symbols()
+    x, u = args[0], args[1]
+    j = stage_cost(*args)
+    return ca.Function("stage_grad", list(args), [ca.densify(ca.gradient(j, x)), ca.densify(ca.gradient(j, u))],
+                       ["x", "u", "p_opp", "track", "w"], ["j_x", "j_u"])
+
+
+def stage_hessian_function() -> ca.Function:
+    """``(x, u, p_opp, track, w) -> (J_x, J_u, J_xx, J_xu, J_uu, J_xp)``: gradient and exact second derivatives
+    of the stage cost, ``J_xp`` the mixed derivative in the state and the opponent's position (the coupling of
+    the game)."""
+    args = stage_symbols()
+    x, u, p_opp = args[0], args[1], args[2]
+    j = stage_cost(*args)
+    j_x, j_u = ca.gradient(j, x), ca.gradient(j, u)
+    outs = [j_x, j_u, ca.jacobian(j_x, x), ca.jacobian(j_x, u), ca.jacobian(j_u, u), ca.jacobian(j_x, p_opp)]
+    return ca.Function("stage_hess", list(args), [ca.densify(o) for o in outs], ["x", "u", "p_opp", "track", "w"],
+                       ["j_x", "j_u", "j_xx", "j_xu", "j_uu", "j_xp"])
+
+
 @dataclass(frozen=True)
 class StageContext:
     """Everything but the decision variables that a horizon's cost needs, per stage (K rows each)."""
@@ -128,16 +179,15 @@ class RacingCost:
         self.horizon = horizon
         self._value = FastFunction(compile_function(stage_cost_function().map(horizon)))
         self._gn = FastFunction(compile_function(stage_gauss_newton_function().map(horizon)))
+        self._grad = None  # the game's kernels, compiled on first use
+        self._hess = None
         gates = np.array([g.s for g in track.gates]) if track.gates else np.zeros(0)
         self._gate_s = gates
 
     # ------------------------------------------------------------------ parameters
     def track_params(self, theta: np.ndarray) -> np.ndarray:
         """(K, 13): the centre line's Taylor cubic at each ``theta`` (exact spline value and derivatives)."""
-        out = np.empty((len(theta), N_TRACK))
-        out[:, 0] = theta
-        out[:, 1:] = self.track.taylor(theta).reshape(len(theta), 12)
-        return out
+        return self.track.taylor_rows(theta)
 
     def contour_weight(self, theta: np.ndarray) -> np.ndarray:
         """q_c(theta): the contouring weight, raised with a Gaussian profile around each gate."""
@@ -165,13 +215,19 @@ class RacingCost:
         weights[:, W_QVEL] = w.q_vel
         weights[:, W_VMAX] = v_max
         weights[:, W_VTHETA_OPP] = v_theta_opp
+        weights[:, W_DCOL] = w.collision_smoothing_m
+        weights[:, W_DVEL] = w.speed_smoothing_m2_s2
         return StageContext(np.ascontiguousarray(p_opp, dtype=float), weights)
 
     # ------------------------------------------------------------------ evaluation
     def value(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> float:
         """J^i of a horizon: ``xs`` (K, 11) = x[1..K], ``us`` (K, 4) = u[0..K-1]."""
+        return float(np.sum(self.stage_values(xs, us, ctx)))
+
+    def stage_values(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> np.ndarray:
+        """The stage costs (K,) of a horizon."""
         (stage,) = self._value(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
-        return float(np.sum(stage))
+        return stage.ravel().copy()
 
     def gauss_newton(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext):
         """Residuals and Jacobians per stage: ``r (K, 10)``, ``r_x (K, 10, 11)``, ``r_u (K, 10, 4)``, ``l_x (K, 11)``.
@@ -185,3 +241,27 @@ class RacingCost:
         r_x = e_x.reshape(k, NX, N_RES).transpose(0, 2, 1) * root[:, :, None]
         r_u = e_u.reshape(k, NU, N_RES).transpose(0, 2, 1) * root[:, :, None]
         return e * root, r_x, r_u, l_x.copy()
+
+    def gradients(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> tuple[np.ndarray, np.ndarray]:
+        """Per-stage ``dJ/dx`` (K, 11) and ``dJ/du`` (K, 4) at ``(xs = x[1..K], us)`` (fresh arrays)."""
+        if self._grad is None:
+            from planners.casadi_fast import FastFunction, compile_function
+
+            self._grad = FastFunction(compile_function(stage_gradient_function().map(self.horizon)))
+        j_x, j_u = self._grad(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
+        return j_x.copy(), j_u.copy()
+
+    def hessians(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext):
+        """Per-stage gradient and exact second derivatives: ``j_x (K, 11)``, ``j_u (K, 4)``, ``j_xx (K, 11, 11)``,
+        ``j_xu (K, 11, 4)``, ``j_uu (K, 4, 4)``, ``j_xp (K, 11, 3)`` (fresh arrays)."""
+        if self._hess is None:
+            from planners.casadi_fast import FastFunction, compile_function
+
+            self._hess = FastFunction(compile_function(stage_hessian_function().map(self.horizon)))
+        k = self.horizon
+        j_x, j_u, j_xx, j_xu, j_uu, j_xp = self._hess(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]),
+                                                      ctx.weights)
+        # CasADi is column-major: an (r x c K) output is memory (c K, r) -> (K, c, r) -> transpose to (K, r, c).
+        return (j_x.copy(), j_u.copy(), j_xx.reshape(k, NX, NX).transpose(0, 2, 1).copy(),
+                j_xu.reshape(k, NU, NX).transpose(0, 2, 1).copy(), j_uu.reshape(k, NU, NU).transpose(0, 2, 1).copy(),
+                j_xp.reshape(k, 3, NX).transpose(0, 2, 1).copy())

@@ -33,7 +33,8 @@ _NO_OPPONENT = np.array([0.0, 0.0, 1.0e3])
 class SinglePlayerProblem:
     """One player's contouring problem on a track: the cost, the SQP, and the warm start between calls."""
 
-    def __init__(self, track: Track, rules: Rules, config: PlannerConfig):
+    def __init__(self, track: Track, rules: Rules, config: PlannerConfig, timed: bool = True):
+        self.timed = timed  # False: no wall-clock budget (see PlannerContext)
         self.track = track
         self.rules = rules
         self.config = config
@@ -58,19 +59,24 @@ class SinglePlayerProblem:
         return self.last.shifted_inputs(t, k, x0), False
 
     def solve(self, t: float, x0: np.ndarray, p_opp: np.ndarray, *, attacker: bool, collision: bool,
-              v_theta_opp) -> SQPResult:
+              v_theta_opp, us_guess: np.ndarray | None = None) -> SQPResult:
         """Best response to an opponent at positions ``p_opp`` (K, 3) over the horizon.
 
-        ``attacker`` sets the role's speed limit, ``collision`` whether the collision term is on.
+        ``attacker`` sets the role's speed limit, ``collision`` whether the collision term is on. The SQP starts
+        from ``us_guess`` if given (inputs on the knots ``t + k dt``), else from the previous plan shifted.
         """
-        us0, cold = self.warm_start(t, x0)
+        if us_guess is not None:
+            us0, cold = us_guess, not np.any(us_guess)
+        else:
+            us0, cold = self.warm_start(t, x0)
         theta_guess = self.sqp.rollout(x0, self.sqp.make_feasible(x0, us0))[:, THETA]
         ctx = self.cost.context(
             theta_guess, p_opp, attacker=collision,
             v_max=self.config.planned_speed(self.rules, attacker),
             r_col=self.config.planned_collision_radius(self.rules), v_theta_opp=v_theta_opp)
         s = self.config.sqp
-        return self.sqp.solve(x0, us0, ctx, s.max_iterations_cold if cold else s.max_iterations)
+        return self.sqp.solve(x0, us0, ctx, s.max_iterations_cold if cold else s.max_iterations,
+                              None if self.timed else float("inf"))
 
     def to_plan(self, t: float, result: SQPResult, solve_time: float, opponent: np.ndarray | None) -> Plan:
         """Turn a solve into a plan; a failed solve becomes the previous plan (FALLBACK) or FAILED."""
@@ -90,13 +96,14 @@ class SinglePlayerProblem:
 class ContouringMPC:
     """``mpc_cvel`` (``prediction="cvel"``) or ``mpc_sopt`` (``prediction="sopt"``)."""
 
-    def __init__(self, track: Track, rules: Rules, config: PlannerConfig, prediction: str = "cvel"):
+    def __init__(self, track: Track, rules: Rules, config: PlannerConfig, prediction: str = "cvel",
+                 timed: bool = True):
         if prediction not in ("cvel", "sopt"):
             raise ValueError(f"prediction must be 'cvel' or 'sopt', got {prediction!r}")
         self.name = f"mpc_{prediction}"
         self.prediction = prediction
-        self.ego = SinglePlayerProblem(track, rules, config)
-        self.opp = SinglePlayerProblem(track, rules, config) if prediction == "sopt" else None
+        self.ego = SinglePlayerProblem(track, rules, config, timed)
+        self.opp = SinglePlayerProblem(track, rules, config, timed) if prediction == "sopt" else None
 
     def reset(self) -> None:
         self.ego.reset()
@@ -153,9 +160,9 @@ def constant_velocity_prediction(x: np.ndarray, times: np.ndarray) -> np.ndarray
 
 def make_mpc_cvel(ctx) -> ContouringMPC:
     """Registry factory of ``mpc_cvel``."""
-    return ContouringMPC(ctx.track, ctx.rules, ctx.config, "cvel")
+    return ContouringMPC(ctx.track, ctx.rules, ctx.config, "cvel", ctx.timed)
 
 
 def make_mpc_sopt(ctx) -> ContouringMPC:
     """Registry factory of ``mpc_sopt``."""
-    return ContouringMPC(ctx.track, ctx.rules, ctx.config, "sopt")
+    return ContouringMPC(ctx.track, ctx.rules, ctx.config, "sopt", ctx.timed)

@@ -56,9 +56,12 @@ class CostWeights:
     mu: float               # progress reward per (m/s) of v_theta
     q_col: float            # attacker-only collision penalty
     q_vel: float            # velocity-limit penalty
+    collision_smoothing_m: float   # the collision penalty's square is smoothed over its first this many metres
+    speed_smoothing_m2_s2: float   # the speed penalty's square is smoothed over this much of |v|^2 - v_max^2
 
     def __post_init__(self):
-        for name in ("q_c", "q_l", "q_jerk", "q_dv_theta", "q_c_gate_width_m"):
+        for name in ("q_c", "q_l", "q_jerk", "q_dv_theta", "q_c_gate_width_m", "collision_smoothing_m",
+                     "speed_smoothing_m2_s2"):
             require(getattr(self, name) > 0, name, "must be positive")
         for name in ("q_c_gate_gain", "mu", "q_col", "q_vel"):
             require(getattr(self, name) >= 0, name, "must be >= 0")
@@ -97,12 +100,36 @@ class SQPSettings:
 
 
 @dataclass(frozen=True)
+class MPGSettings:
+    """The model predictive game (planners.mpg)."""
+
+    tolerance: float              # natural residual of the game's MCP at which it counts as solved
+    max_iterations: int           # semismooth Newton iterations per planning step
+    time_budget_s: float          # wall time of one planning step, crash included
+    best_response_sweeps: int     # Gauss-Seidel sweeps of SQP best responses for the crash point
+    best_response_iterations: int         # SQP iterations per best response
+    best_response_cost_tolerance: float   # the SQP's relative stopping tolerance there (tighter than the MPC's)
+    multistart_distance_m: float  # the attacker's best response is also started afresh when its plan comes
+                                  # within the planned collision radius plus this of the defender
+
+    def __post_init__(self):
+        require(self.tolerance > 0, "tolerance", "must be positive")
+        require(self.max_iterations >= 1, "max_iterations", "must be >= 1")
+        require(self.time_budget_s > 0, "time_budget_s", "must be positive")
+        require(self.best_response_sweeps >= 1, "best_response_sweeps", "must be >= 1")
+        require(self.best_response_iterations >= 1, "best_response_iterations", "must be >= 1")
+        require(self.best_response_cost_tolerance > 0, "best_response_cost_tolerance", "must be positive")
+        require(self.multistart_distance_m >= 0, "multistart_distance_m", "must be >= 0")
+
+
+@dataclass(frozen=True)
 class PlannerConfig:
     model: ModelSettings
     limits: LimitSettings
     cost: CostWeights
     margins: Margins
     sqp: SQPSettings
+    mpg: MPGSettings
 
     def point_mass(self) -> PointMassModel:
         return PointMassModel(self.model.dt_s, self.model.horizon)

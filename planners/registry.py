@@ -19,11 +19,17 @@ from planners.track import Track
 
 @dataclass(frozen=True)
 class PlannerContext:
-    """What every planner is built from."""
+    """What every planner is built from.
+
+    ``timed=False`` switches planners' wall-clock budgets off (iteration limits still bound them): in the
+    ``sync`` and ``delay`` execution modes the clock stops while planners compute (paper Sec. VI), and a budget
+    that a loaded machine hits at a different iteration would make the same seed give a different race.
+    """
 
     track: Track
     rules: Rules
     config: PlannerConfig
+    timed: bool = True
 
 
 Factory = Callable[[PlannerContext], Planner]
@@ -32,6 +38,7 @@ Factory = Callable[[PlannerContext], Planner]
 _BUILTIN = {
     "mpc_cvel": "planners.mpc:make_mpc_cvel",
     "mpc_sopt": "planners.mpc:make_mpc_sopt",
+    "mpg": "planners.mpg:make_mpg",
 }
 _REGISTERED: dict[str, Factory] = {}
 

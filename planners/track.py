@@ -176,6 +176,9 @@ class Track:
         # coef[i, k, :] multiplies tau**(3-k) on knot interval i (scipy's layout, highest power first).
         self._coef = np.ascontiguousarray(np.transpose(spline.c, (1, 0, 2)))
         self._coef_py = [tuple(row) for row in self._coef.reshape(m, 12).tolist()]  # fast scalar path
+        from planners.track_kernel import TaylorKernel
+
+        self._kernel = TaylorKernel(self._coef.reshape(m, 12), self._h, length)
         self._spline = spline
         self._waypoint_chord = raw
 
@@ -230,17 +233,28 @@ class Track:
         out = np.matmul(basis, self._coef[i]).transpose(1, 0, 2)
         return out.reshape((order + 1, *s_arr.shape, 3))
 
+    def taylor_rows(self, s: np.ndarray) -> np.ndarray:
+        """(n, 13) rows [s, p, p', p''/2, p'''/6]: the cost's per-stage track parameters (C kernel)."""
+        if self._kernel.available:
+            return self._kernel(s)
+        s = np.asarray(s, dtype=float).ravel()
+        rows = np.empty((len(s), 13))
+        rows[:, 0] = s
+        rows[:, 1:] = self.taylor(s).reshape(len(s), 12)
+        return rows
+
     def taylor(self, s: np.ndarray) -> np.ndarray:
         """Taylor coefficients of the centre line at each ``s`` (n,): shape (n, 4, 3), rows p, p', p''/2, p'''/6."""
         i, tau = self._locate(np.asarray(s, dtype=float).ravel())
-        n = tau.shape[0]
-        m = np.zeros((n, 4, 4))  # maps the interval's [c0, c1, c2, c3] (of tau^3..1) to Taylor coefficients
-        t2 = tau * tau
-        m[:, 0, 0], m[:, 0, 1], m[:, 0, 2], m[:, 0, 3] = t2 * tau, t2, tau, 1.0
-        m[:, 1, 0], m[:, 1, 1], m[:, 1, 2] = 3.0 * t2, 2.0 * tau, 1.0
-        m[:, 2, 0], m[:, 2, 1] = 3.0 * tau, 1.0
-        m[:, 3, 0] = 1.0
-        return np.matmul(m, self._coef[i])
+        c = self._coef[i]  # (n, 4, 3): c0 tau^3 + c1 tau^2 + c2 tau + c3 on the interval
+        t = tau[:, None]
+        c0, c1, c2 = c[:, 0], c[:, 1], c[:, 2]
+        out = np.empty_like(c)
+        out[:, 3] = c0
+        out[:, 2] = 3.0 * c0 * t + c1
+        out[:, 1] = (3.0 * c0 * t + 2.0 * c1) * t + c2
+        out[:, 0] = ((c0 * t + c1) * t + c2) * t + c[:, 3]
+        return out
 
     def position(self, s) -> np.ndarray:
         """Centre-line position at arc length ``s`` (scalar -> (3,), array (n,) -> (n, 3)), metres."""

@@ -16,6 +16,12 @@ from planners.rules import load_rules
 from planners.track import load_track
 
 
+def smoothed_square(m, delta):
+    if m <= 0.0:
+        return 0.0
+    return m**3 / (3 * delta) if m < delta else m * m - delta * m + delta * delta / 3
+
+
 def eq4_by_hand(track, w, xs, us, p_opp, attacker, v_max, r_col, v_theta_opp, q_c_stage):
     """Paper Eq. 4 written out directly with the exact spline (no Taylor cubic, no residual form)."""
     total = 0.0
@@ -30,8 +36,8 @@ def eq4_by_hand(track, w, xs, us, p_opp, attacker, v_max, r_col, v_theta_opp, q_
         total += w.mu * (v_theta_opp[k] - v_theta)
         if attacker:
             dist = np.sqrt(np.sum((p - p_opp[k]) ** 2) + DIST_SMOOTHING_M2)
-            total += w.q_col * max(0.0, r_col - dist) ** 2
-        total += w.q_vel * max(0.0, v @ v - v_max**2) ** 2
+            total += w.q_col * smoothed_square(r_col - dist, w.collision_smoothing_m)
+        total += w.q_vel * smoothed_square(v @ v - v_max**2, w.speed_smoothing_m2_s2)
     return total
 
 
@@ -78,11 +84,13 @@ def test_collision_term_only_for_the_attacker_and_velocity_term_only_over_the_li
     dfd = cost.context(xs[:, 9], p_opp, attacker=False, v_max=2.0, r_col=0.5)
     # ~ q_col * r_col^2 per stage for the attacker, nothing for the defender
     gap = cost.value(xs, us, att) - cost.value(xs, us, dfd)
-    assert gap == pytest.approx(20 * cfg.cost.q_col * (0.5 - np.sqrt(DIST_SMOOTHING_M2)) ** 2, rel=1e-9)
+    expected = smoothed_square(0.5 - np.sqrt(DIST_SMOOTHING_M2), cfg.cost.collision_smoothing_m)
+    assert gap == pytest.approx(20 * cfg.cost.q_col * expected, rel=1e-9)
     slow = cost.value(xs, us, dfd)
     faster = cost.context(xs[:, 9], p_opp, attacker=False, v_max=0.9, r_col=0.5)
     over = cost.value(xs, us, faster) - slow
-    assert over == pytest.approx(20 * cfg.cost.q_vel * (1.0 - 0.81) ** 2, rel=1e-9)
+    assert over == pytest.approx(20 * cfg.cost.q_vel * smoothed_square(1.0 - 0.81, cfg.cost.speed_smoothing_m2_s2),
+                                 rel=1e-9)
 
 
 def test_contour_weight_rises_at_gates(setup):

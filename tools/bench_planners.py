@@ -45,8 +45,9 @@ def observations(log: RaceLog, stride: int) -> list[tuple[float, tuple[PlayerSta
     return out
 
 
-def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:
-    times, cpu, iters, failures = [], [], [], 0
+def solve_sequence(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:
+    """Raw per-solve records of planner ``name`` answering ``obs_seq`` from every player's seat."""
+    times, cpu, iters, statuses = [], [], [], []
     for ego in range(players):
         planner = make_planner(name, ctx)
         planner.reset()
@@ -57,9 +58,20 @@ def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict
             times.append(time.perf_counter() - w0)
             cpu.append(time.thread_time() - c0)
             iters.append(plan.iterations)
-            failures += plan.status in (PlanStatus.FALLBACK, PlanStatus.FAILED)
-    return {"planner": name, "solves": len(times), "solve_time_ms": percentiles_ms(times),
-            "cpu_time_ms": percentiles_ms(cpu), "mean_iterations": float(np.mean(iters)), "failures": int(failures)}
+            statuses.append(plan.status.value)
+    return {"times": times, "cpu": cpu, "iterations": iters, "statuses": statuses}
+
+
+def summarise(name: str, records: dict) -> dict:
+    statuses = records["statuses"]
+    failures = sum(s in (PlanStatus.FALLBACK.value, PlanStatus.FAILED.value) for s in statuses)
+    return {"planner": name, "solves": len(records["times"]), "solve_time_ms": percentiles_ms(records["times"]),
+            "cpu_time_ms": percentiles_ms(records["cpu"]), "mean_iterations": float(np.mean(records["iterations"])),
+            "failures": int(failures), "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}}
+
+
+def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:
+    return summarise(name, solve_sequence(name, ctx, obs_seq, players))
 
 
 def bench_ipopt(ctx: PlannerContext, obs_seq, samples: int, rng: np.random.Generator) -> dict:
