@@ -70,6 +70,19 @@ def build_parser() -> argparse.ArgumentParser:
     race.add_argument("--world-config", default=None, help="world settings file (default configs/world.yaml)")
     race.add_argument("--out", default=None, help="output folder (default runs/<track>-<speed>-<mode>-seed<N>)")
     race.add_argument("--quiet", action="store_true", help="no live progress line")
+
+    train = sub.add_parser("train", help="train an LMPG policy (paper Alg. 1)",
+                           description="Train LMPG by simultaneous gradient play with Alg. 1's data aggregation.")
+    train.add_argument("--tracks", nargs="+", default=["lemniscate"], help="track names or files to train on")
+    train.add_argument("--speed", default="high", help="speed setting (rules)")
+    train.add_argument("--epochs", type=int, default=None, help="epochs (default configs/lmpg.yaml)")
+    train.add_argument("--episodes", type=int, default=None, help="rollout episodes per epoch")
+    train.add_argument("--lr", type=float, default=None, help="learning rate")
+    train.add_argument("--seed", type=int, default=0)
+    train.add_argument("--eval-every", type=int, default=None, help="epochs between evaluation races (0: none)")
+    train.add_argument("--out", default="runs/train", help="output folder: checkpoint, metrics, TensorBoard")
+    train.add_argument("--resume", default=None, help="checkpoint to continue from")
+    train.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
 
 
@@ -79,6 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "race":
         return _race(args)
+    if args.command == "train":
+        from groundstation.train import main_train
+
+        return main_train(args)
     parser.error(f"unknown command {args.command}")
     return EXIT_USAGE
 

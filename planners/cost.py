@@ -202,22 +202,30 @@ class RacingCost:
     def context(self, theta_guess: np.ndarray, p_opp: np.ndarray, *, attacker: bool, v_max: float,
                 r_col: float, v_theta_opp: np.ndarray | float = 0.0) -> StageContext:
         """Stage context for a solve: ``theta_guess`` (K,) schedules q_c; ``p_opp`` (K, 3) the opponent."""
-        w = self.weights
-        k = self.horizon
-        weights = np.empty((k, N_W))
-        weights[:, W_QC] = self.contour_weight(theta_guess)
-        weights[:, W_QL] = w.q_l
-        weights[:, W_QJ] = w.q_jerk
-        weights[:, W_QDV] = w.q_dv_theta
-        weights[:, W_MU] = w.mu
-        weights[:, W_QCOL] = w.q_col if attacker else 0.0
-        weights[:, W_RCOL] = r_col
-        weights[:, W_QVEL] = w.q_vel
-        weights[:, W_VMAX] = v_max
-        weights[:, W_VTHETA_OPP] = v_theta_opp
-        weights[:, W_DCOL] = w.collision_smoothing_m
-        weights[:, W_DVEL] = w.speed_smoothing_m2_s2
+        weights = self.weight_rows(np.asarray(theta_guess)[None], np.array([attacker]), np.array([v_max]), r_col,
+                                   np.broadcast_to(np.asarray(v_theta_opp, dtype=float), (1, len(theta_guess))))[0]
         return StageContext(np.ascontiguousarray(p_opp, dtype=float), weights)
+
+    def weight_rows(self, theta: np.ndarray, attacker: np.ndarray, v_max: np.ndarray, r_col: float,
+                    v_theta_opp: np.ndarray | float = 0.0) -> np.ndarray:
+        """Stage weights (B, S, 12) for B horizons of S stages: ``theta`` (B, S) schedules q_c, ``attacker``
+        (B,) switches the collision term, ``v_max`` (B,) is each horizon's planned speed limit."""
+        w = self.weights
+        b, n = theta.shape
+        weights = np.empty((b, n, N_W))
+        weights[:, :, W_QC] = self.contour_weight(theta.ravel()).reshape(b, n)
+        weights[:, :, W_QL] = w.q_l
+        weights[:, :, W_QJ] = w.q_jerk
+        weights[:, :, W_QDV] = w.q_dv_theta
+        weights[:, :, W_MU] = w.mu
+        weights[:, :, W_QCOL] = np.where(np.asarray(attacker, dtype=bool), w.q_col, 0.0)[:, None]
+        weights[:, :, W_RCOL] = r_col
+        weights[:, :, W_QVEL] = w.q_vel
+        weights[:, :, W_VMAX] = np.asarray(v_max, dtype=float)[:, None]
+        weights[:, :, W_VTHETA_OPP] = v_theta_opp
+        weights[:, :, W_DCOL] = w.collision_smoothing_m
+        weights[:, :, W_DVEL] = w.speed_smoothing_m2_s2
+        return weights
 
     # ------------------------------------------------------------------ evaluation
     def value(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> float:

@@ -88,6 +88,9 @@ class DenseQP:
             return None  # an empty interval: infeasible
         q = self._forward(linv, g)
         x = self._active_set(linv, q, lo, hi)
+        if x is None and self._working:
+            self._working = []  # a working set carried over from a different problem can mislead: start cold
+            x = self._active_set(linv, q, lo, hi)
         if x is not None:
             return x
         self.fallbacks += 1
@@ -136,9 +139,36 @@ class DenseQP:
             if viol[r] <= tol[r]:
                 self._working = working
                 return x
-            working.append((r, 1 if above[r] > below[r] else -1))
+            side = 1 if above[r] > below[r] else -1
+            if working:
+                blocking = self._dependent_block(linv, working, lam, r, side)
+                if blocking is None:
+                    return None  # the new bound cannot be met together with the working ones: infeasible
+                if blocking >= 0:
+                    working.pop(blocking)  # Goldfarb-Idnani: the bound a pure dual step drives to zero
+                    self.changes += 1
+            working.append((r, side))
             self.changes += 1
         return None
+
+    def _dependent_block(self, linv, working, lam, r, side) -> int | None:
+        """If row ``r`` depends linearly on the working rows, the index (in ``working``) of the bound to drop
+        before adding it — the first whose multiplier a dual step along the representation of row ``r``
+        drives to zero — or None if there is none (no point satisfies them all). -1 if ``r`` is independent."""
+        rows = np.fromiter((w for w, _ in working), dtype=np.int64, count=len(working))
+        y_w = self._forward(linv, np.ascontiguousarray(self._a[rows].T))
+        y_r = self._forward(linv, self._a[r])
+        coef, *_ = np.linalg.lstsq(y_w, y_r, rcond=None)
+        if np.linalg.norm(y_w @ coef - y_r) > 1e-9 * max(1.0, float(np.linalg.norm(y_r))):
+            return -1
+        sides = np.fromiter((s for _, s in working), dtype=float, count=len(working))
+        mu = sides * lam                 # oriented multipliers, >= 0
+        ratio_dir = side * coef * sides  # n_r = sum(ratio_dir_j n_j) with oriented normals n_j = s_j a_j
+        positive = ratio_dir > 1e-12
+        if not positive.any():
+            return None
+        candidates = np.flatnonzero(positive)
+        return int(candidates[np.argmin(mu[candidates] / ratio_dir[candidates])])
 
     # ------------------------------------------------------------------ fallback
     def _with_proxsuite(self, h, g, lo, hi, linv, q) -> np.ndarray | None:

@@ -39,6 +39,8 @@ _BUILTIN = {
     "mpc_cvel": "planners.mpc:make_mpc_cvel",
     "mpc_sopt": "planners.mpc:make_mpc_sopt",
     "mpg": "planners.mpg:make_mpg",
+    "lmpg": "planners.lmpg.planner:make_lmpg",
+    "lmpg_gen": "planners.lmpg.planner:make_lmpg_gen",
 }
 _REGISTERED: dict[str, Factory] = {}
 

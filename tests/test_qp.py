@@ -97,3 +97,22 @@ def test_dependent_bounds_are_handled():
     qp = DenseQP(n, c)
     x = qp.solve(g, np.array([-5.0, -5.0]), np.array([1.0, 2.0]), -np.ones(n), np.ones(n), h=h)
     np.testing.assert_allclose(x, np.ones(n), atol=1e-9)
+
+
+def test_projection_onto_inputs_and_their_running_sums_with_many_dependent_bounds():
+    """LMPG's channel QP (min |u - u_hat|^2, boxes on u and on dt * cumsum(u)) with u_hat far outside the limits:
+    twenty and more bounds compete for twenty variables, and the working set must swap dependent ones
+    (Goldfarb-Idnani's dual step) instead of failing. Checked against the KKT conditions."""
+    k, dt = 20, 0.1
+    c = dt * np.tril(np.ones((k, k)))
+    rng = np.random.default_rng(11)
+    qp = DenseQP(k, c, constant_hessian=np.eye(k))
+    for _ in range(300):
+        u_hat = rng.normal(scale=40.0, size=k)
+        s0 = rng.uniform(0.0, 3.9)
+        lo, hi = np.full(k, 0.0 - s0), np.full(k, 3.9 - s0)
+        x = qp.solve(-u_hat, lo, hi, np.full(k, -7.0), np.full(k, 7.0))
+        assert x is not None
+        primal, stationarity = _kkt_residual(np.eye(k), -u_hat, c, lo, hi, np.full(k, -7.0), np.full(k, 7.0), x)
+        assert primal < 1e-9 and stationarity < 1e-6
+    assert qp.fallbacks == 0

@@ -1,0 +1,1 @@
+"""LMPG, the learned model predictive game (paper Sec. V): encoding, policy, QP layer, planner, training maths."""

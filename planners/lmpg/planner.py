@@ -1,0 +1,121 @@
+"""``lmpg`` / ``lmpg_gen``: the learned model predictive game as a planner.
+
+Each planning step encodes the state for both players, runs their networks (plain numpy) and projects each
+reference onto the actuation limits with the exact active-set QP (four 20-variable QPs, ``ChannelProjector``):
+the ego's strategy is its plan, the opponent's is the prediction. A few hundred microseconds, no autograd, one
+thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/models/lmpg_<track>.pt``);
+``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
+"""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from planners.dynamics import NU
+from planners.lmpg.encoding import encode
+from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
+from planners.lmpg.qp_layer import ChannelProjector
+from planners.plan import Observation, Plan, PlanStatus, initial_state
+from planners.planner_config import PlannerConfig
+from planners.rules import Rules
+from planners.track import Track
+
+MODEL_DIR = Path(__file__).resolve().parent / "models"
+
+
+class ModelNotFound(KeyError):
+    pass
+
+
+def model_path(name: str) -> Path:
+    path = MODEL_DIR / f"{name}.pt"
+    if not path.is_file():
+        shipped = ", ".join(sorted(p.stem for p in MODEL_DIR.glob("*.pt"))) or "none"
+        raise ModelNotFound(f"no LMPG model {name!r} (shipped: {shipped}); train one with `groundstation train`")
+    return path
+
+
+def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
+    """The two players' networks of a checkpoint and its metadata."""
+    data = torch.load(path, map_location="cpu", weights_only=False)
+    shape = NetworkShape(tuple(data["network"]["hidden"]), float(data["network"]["output_gain"]))
+    if int(data["horizon"]) != horizon:
+        raise ValueError(f"{path}: trained for a horizon of {data['horizon']} stages, the planner has {horizon}")
+    nets = []
+    for state in data["networks"]:
+        net = PolicyNet(horizon, shape, np.zeros(NU), torch.Generator().manual_seed(0))
+        net.load_state_dict(state)
+        nets.append(net)
+    return nets, data
+
+
+class LMPGPlanner:
+    def __init__(self, track: Track, rules: Rules, config: PlannerConfig, checkpoint: Path, name: str = "lmpg",
+                 relax: float = 0.0):
+        self.name = name
+        self.track, self.rules, self.config = track, rules, config
+        self.model = config.point_mass()
+        self.limits = config.actuation_limits(rules)
+        nets, self.meta = load_networks(checkpoint, self.model.horizon)
+        self._mlps = [NumpyMLP(net) for net in nets]
+        self._project = [ChannelProjector(self.limits, self.model.dt, self.model.horizon) for _ in range(2)]
+        self.relax = relax
+        self.last: Plan | None = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    def strategy(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool) -> np.ndarray | None:
+        """Inputs (K, 4) of network ``slot`` for the ego state against the opponent state (planner-model states)."""
+        obs = encode(self.track, ego[None], None if opp is None else opp[None], np.array([attacker]))[0]
+        return self._project[slot](self._mlps[slot](obs), ego, self.relax)
+
+    def plan(self, obs: Observation) -> Plan:
+        start = time.perf_counter()
+        ego_state = initial_state(obs.players[obs.ego], self.track.tangent(obs.players[obs.ego].progress),
+                                  self.limits.v_theta_max)
+        opp_index = obs.opponent
+        opp_state = None
+        if opp_index is not None:
+            opp = obs.players[opp_index]
+            opp_state = initial_state(opp, self.track.tangent(opp.progress), self.limits.v_theta_max)
+        try:
+            us = self.strategy(0, ego_state, opp_state, obs.ego_is_attacker)
+            prediction = None
+            if opp_state is not None:
+                u_opp = self.strategy(1, opp_state, ego_state, obs.attacker == opp_index)
+                prediction = self.model.rollout(opp_state, u_opp) if u_opp is not None else None
+        except Exception as exc:  # never crash a race
+            return self._fallback(obs, start, f"LMPG raised {type(exc).__name__}: {exc}")
+        if us is None:
+            return self._fallback(obs, start, "the trajectory QP failed")
+        plan = Plan(obs.t, self.model.dt, self.model.rollout(ego_state, us), us, PlanStatus.OK, prediction, 1,
+                    time.perf_counter() - start)
+        self.last = plan
+        return plan
+
+    def _fallback(self, obs: Observation, start: float, message: str) -> Plan:
+        elapsed = time.perf_counter() - start
+        if self.last is not None and obs.t < self.last.t_end:
+            old = self.last
+            return Plan(old.t0, old.dt, old.states, old.inputs, PlanStatus.FALLBACK, old.opponent, 0, elapsed,
+                        old.cost, message)
+        k = self.model.horizon
+        x0 = initial_state(obs.players[obs.ego], self.track.tangent(obs.players[obs.ego].progress),
+                           self.limits.v_theta_max)
+        return Plan(obs.t, self.model.dt, np.tile(x0, (k + 1, 1)), np.zeros((k, NU)), PlanStatus.FAILED, None, 0,
+                    elapsed, float("nan"), message)
+
+
+def make_lmpg(ctx) -> LMPGPlanner:
+    """Registry factory of ``lmpg``: the model trained for this race's track."""
+    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path(f"lmpg_{ctx.track.name}"), "lmpg")
+
+
+def make_lmpg_gen(ctx) -> LMPGPlanner:
+    """Registry factory of ``lmpg_gen``: the generalist, for tracks it never saw."""
+    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path("lmpg_gen"), "lmpg_gen")

@@ -1,0 +1,73 @@
+"""LMPG's networks: an MLP per player from the observation ``H^i`` to reference inputs ``u_hat`` over the horizon.
+
+``u_hat = scale * tanh-MLP(H^i)``, with ``scale`` the input limits times ``output_gain`` so that the reference can
+ask for (a little more than) full jerk; the trajectory-optimisation layer then finds the feasible strategy
+closest to it. Training runs the torch module; the planner runs :class:`NumpyMLP`, the same weights in plain
+numpy (no autograd, one thread: ~15 us for a 26-256-256-80 network).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import nn
+
+from planners.dynamics import NU, ActuationLimits
+from planners.lmpg.encoding import N_OBS
+
+
+@dataclass(frozen=True)
+class NetworkShape:
+    hidden: tuple[int, ...]
+    output_gain: float     # u_hat can reach output_gain x the input limits
+
+
+def output_scale(limits: ActuationLimits, gain: float) -> np.ndarray:
+    _, uub = limits.input_bounds()
+    return gain * uub
+
+
+class PolicyNet(nn.Module):
+    """``(B, 26) -> (B, K, 4)`` reference inputs, float64."""
+
+    def __init__(self, horizon: int, shape: NetworkShape, scale: np.ndarray, generator: torch.Generator):
+        super().__init__()
+        self.horizon = horizon
+        sizes = (N_OBS, *shape.hidden)
+        layers: list[nn.Module] = []
+        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+            layers += [nn.Linear(a, b, dtype=torch.float64), nn.Tanh()]
+        last = nn.Linear(sizes[-1], horizon * NU, dtype=torch.float64)
+        layers.append(last)
+        self.body = nn.Sequential(*layers)
+        self.register_buffer("scale", torch.as_tensor(np.tile(scale, horizon)))
+        with torch.no_grad():  # seeded initialisation (torch's default uses the global generator)
+            for module in self.body:
+                if isinstance(module, nn.Linear):
+                    bound = 1.0 / np.sqrt(module.in_features)
+                    module.weight.uniform_(-bound, bound, generator=generator)
+                    module.bias.uniform_(-bound, bound, generator=generator)
+            last.weight.mul_(0.1)  # start near zero reference inputs
+            last.bias.zero_()
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return (torch.tanh(self.body(obs)) * self.scale).reshape(-1, self.horizon, NU)
+
+
+class NumpyMLP:
+    """The same network evaluated in numpy for one observation (the planner's inference path)."""
+
+    def __init__(self, net: PolicyNet):
+        self.layers = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
+                       for m in net.body if isinstance(m, nn.Linear)]
+        self.scale = net.scale.numpy().copy()
+        self.horizon = net.horizon
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        h = obs
+        for w, b in self.layers[:-1]:
+            h = np.tanh(w @ h + b)
+        w, b = self.layers[-1]
+        return (np.tanh(w @ h + b) * self.scale).reshape(self.horizon, NU)
