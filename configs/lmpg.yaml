@@ -1,13 +1,23 @@
 # LMPG (paper Sec. V, Alg. 1): the networks and their training. SI units.
 network:
   hidden: [256, 256]
-  output_gain: 1.2          # u_hat can ask for 1.2 x the input limits; the QP layer makes it feasible
+  output_gain: 1.0          # a network output of 1 asks for the input limit; the QP layer makes it feasible
+  observation:
+    lookahead_points: 8     # centre-line points ahead (paper: 3, which reach 2.25 m of a 6 m horizon)
+    spacing_m: 0.75         # paper: 0.75 m
+    world_position: true    # also the arena position (paper's p^i): a track-specific policy recalls the track
 training:
   epochs: 30
   episodes_per_epoch: 16
   episode_s: 3.0            # each rollout: 60 planning steps of 50 ms
-  batch_size: 128
+  start_states_per_epoch: 512  # Alg. 1 stores each episode's random start; we add this many more per epoch
+  loss_scale: 1000.0        # a state costing more counts as if it cost this (states about to crash swamp the rest)
+  batch_size: 32
+  passes_per_epoch: 3       # Alg. 1 makes one pass; rollouts cost ~3 ms a state here, an update 0.3 ms a state
   learning_rate: 1.0e-3
+  warmup_steps: 100         # linear ramp of the learning rate
+  max_grad_norm: 1000.0
+  projection_weight: 10.0   # pulls references beyond the limits back (does not move the optimum)
   delay_probability: 0.5    # Alg. 1: Bernoulli(0.5) delay per player per step
   noise_fraction: 0.05      # Gaussian input noise, 5 % of each limit
   relax_fraction: 0.05      # epsilon: limits relaxed by 5 % during collection

@@ -1,4 +1,4 @@
-"""``groundstation`` command line: ``groundstation race ...``.
+"""``groundstation`` command line: ``groundstation race | tournament | train ...``.
 
 Exit codes: 0 success, 2 bad arguments or a bad config/track file (the message names file, field and
 reason), 1 an unexpected failure.
@@ -82,8 +82,70 @@ def build_parser() -> argparse.ArgumentParser:
     train.add_argument("--eval-every", type=int, default=None, help="epochs between evaluation races (0: none)")
     train.add_argument("--out", default="runs/train", help="output folder: checkpoint, metrics, TensorBoard")
     train.add_argument("--resume", default=None, help="checkpoint to continue from")
+    train.add_argument("--config", default=None,
+                       help="LMPG settings file (default configs/lmpg.yaml; configs/lmpg_gen.yaml for lmpg_gen)")
     train.add_argument("--quiet", action="store_true", help="no progress bar")
+    train.add_argument("--time-limit-min", type=float, default=None,
+                       help="stop after the epoch that reaches this wall time, minutes")
+    tour = sub.add_parser("tournament", help="round robin of planners over tracks and sampled starts",
+                          description="Every pair of players races on every track from --starts sampled starts, "
+                                      "twice per start with roles swapped (paper Sec. VI). Results stream to "
+                                      "OUT/races.jsonl; rerunning with the same --out resumes.")
+    tour.add_argument("--players", nargs="+", required=True, metavar="PLANNER", help="two or more planners")
+    tour.add_argument("--tracks", nargs="+", default=["lemniscate"], help="track names or files")
+    tour.add_argument("--speed", default="high", help="speed setting: low, high, or a rules file")
+    tour.add_argument("--mode", choices=["sync", "delay", "async"], default="sync", help="execution mode")
+    tour.add_argument("--delays", nargs="+", default=None, metavar="A,B",
+                      help="delay mode: delay pairs in seconds for (first, second) player of each pair, a sweep")
+    tour.add_argument("--compute-scale", type=float, default=1.0, help="async mode: scale measured compute times")
+    tour.add_argument("--starts", type=int, default=20, help="sampled starts per track (two races each)")
+    tour.add_argument("--laps", type=int, default=None, help="laps per race (default: the rules')")
+    tour.add_argument("--seed", type=int, default=0, help="seed of the first start (start k uses seed + k)")
+    tour.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    tour.add_argument("--out", required=True, help="tournament folder")
+    tour.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _tournament(args) -> int:
+    from groundstation.outputs import write_json_atomic
+    from groundstation.tournament import plan_tournament, run_tournament, summary_dict, summary_table
+    from planners.registry import is_planner_name, planner_names
+    from planners.rules import load_rules
+    from planners.track import load_track
+
+    def fail(message: str) -> int:
+        print(f"error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+
+    unknown = [p for p in args.players if not is_planner_name(p)]
+    if unknown:
+        return fail(f"unknown planner(s) {unknown}; known planners: {', '.join(planner_names())} "
+                    "(or lmpg@CHECKPOINT)")
+    try:
+        delays = [(0.0, 0.0)]
+        if args.delays:
+            if args.mode != "delay":
+                return fail("--delays needs --mode delay")
+            delays = [tuple(float(x) for x in item.split(",")) for item in args.delays]
+            if any(len(d) != 2 for d in delays):
+                return fail("--delays expects pairs A,B (seconds)")
+        tasks = plan_tournament(args.players, args.tracks, args.speed, args.mode, args.starts, args.seed, args.laps,
+                                delays, args.compute_scale)
+        for track in set(args.tracks):
+            load_track(track)
+        load_rules(args.speed)
+    except (ValueError, KeyError, FileNotFoundError) as exc:
+        return fail(str(exc))
+    rows = run_tournament(tasks, args.out, args.workers, progress=not args.quiet)
+    by = ("track",) + (("delays_s",) if args.mode == "delay" else ())
+    print(summary_table(rows, by))
+    print()
+    print(summary_table(rows))
+    write_json_atomic(os.path.join(args.out, "summary.json"),
+                      {"by_track": summary_dict(rows, by), "overall": summary_dict(rows)})
+    print(f"\n{len(rows)} races in {args.out}/races.jsonl; summary in {args.out}/summary.json")
+    return 0
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,6 +154,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "race":
         return _race(args)
+    if args.command == "tournament":
+        return _tournament(args)
     if args.command == "train":
         from groundstation.train import main_train
 
@@ -105,16 +169,17 @@ def _race(args) -> int:
     from groundstation.plots import plot_trajectories
     from groundstation.race import RaceSetup, run_race
     from planners.config import ConfigError
-    from planners.registry import planner_names
+    from planners.registry import is_planner_name, planner_names
     from sim_hil.execution import ExecutionMode
 
     def fail(message: str) -> int:
         print(f"groundstation race: error: {message}", file=sys.stderr)
         return EXIT_USAGE
 
-    unknown = [p for p in args.players if p not in planner_names()]
+    unknown = [p for p in args.players if not is_planner_name(p)]
     if unknown:
-        return fail(f"unknown planner {unknown[0]!r}; known planners: {', '.join(planner_names())}")
+        return fail(f"unknown planner {unknown[0]!r}; known planners: {', '.join(planner_names())} "
+                    "(or lmpg@CHECKPOINT)")
     if len(args.players) > 2:
         return fail(f"a race has one or two players, got {len(args.players)}")
     try:

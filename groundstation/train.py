@@ -16,6 +16,7 @@ import io
 import json
 import os
 import platform
+import sys
 import time
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -25,11 +26,11 @@ import torch
 
 from groundstation.outputs import atomic_path, write_json_atomic
 from groundstation.referee import Referee
-from planners.config import to_mapping
+from planners.config import ConfigError, to_mapping
 from planners.dynamics import NX
 from planners.lmpg.encoding import encode
 from planners.lmpg.game import LMPGGame
-from planners.lmpg.policy import NetworkShape, NumpyMLP
+from planners.lmpg.policy import NumpyMLP
 from planners.lmpg.qp_layer import ChannelProjector
 from planners.lmpg.settings import LMPGSettings, load_lmpg_settings
 from planners.plan import Plan, PlanStatus, initial_state
@@ -52,6 +53,8 @@ class TrainSetup:
     learning_rate: float | None = None
     eval_every: int | None = None
     quiet: bool = False
+    config: str | None = None     # LMPG settings file (default configs/lmpg.yaml)
+    time_limit_min: float | None = None  # stop after the epoch that reaches this wall time
 
 
 # ----------------------------------------------------------------------------- data aggregation
@@ -67,7 +70,7 @@ def sample_game_state(track: Track, game: LMPGGame, settings, rng: np.random.Gen
         side = np.cross([0.0, 0.0, 1.0], t)
         side /= max(np.linalg.norm(side), 1e-9)
         offset = rng.uniform(-st.lateral_m, st.lateral_m, size=2)
-        limit = game.rules.max_speed(i == attacker)
+        limit = game.config.planned_speed(game.rules, i == attacker)  # the speed the planners aim for
         speed = limit * rng.uniform(st.speed_min_fraction, st.speed_max_fraction)
         states[i, 0:3] = track.position(s) + offset[0] * side + np.array([0.0, 0.0, offset[1]])
         states[i, 3:6] = speed * t
@@ -86,7 +89,7 @@ class RolloutPolicy:
         self.relax = relax
 
     def __call__(self, track: Track, i: int, states: np.ndarray, attacker: int) -> np.ndarray | None:
-        obs = encode(track, states[i][None], states[1 - i][None], np.array([attacker == i]))[0]
+        obs = encode(track, states[i][None], states[1 - i][None], np.array([attacker == i]), self.game.observation)[0]
         return self.projectors[i](self.mlps[i](obs), states[i], self.relax)
 
 
@@ -96,13 +99,16 @@ def rollout(track: Track, game: LMPGGame, policy: RolloutPolicy, world_cfg, rng:
     model, limits = game.model, game.limits
     states, attacker = sample_game_state(track, game, settings, rng)
     world = FastWorld(world_cfg, limits, states[:, 0:9], rng, input_noise_std=0.0)
-    referee = Referee(track, replace(game.rules, laps=100, max_race_time_s=1e9), attacker, 2, states[:, 9])
+    # The referee tracks progress and roles; any violation (R3-R6) ends the episode, as it ends a race: the
+    # states after it are outside anything a race reaches, and their penalties would swamp the rest.
+    race_rules = replace(game.rules, laps=100, max_race_time_s=1e9)
+    referee = Referee(track, race_rules, attacker, 2, states[:, 9])
     period = game.config.model.replan_period_s
     steps_per_plan = max(1, round(period / world.dt))
     noise_std = settings.noise_fraction * limits.input_bounds()[1]
     plans: list[Plan | None] = [None, None]
     visited = []
-    for _ in range(int(round(settings.episode_s / period))):
+    for _ in range(round(settings.episode_s / period)):
         referee.update(world.t, world.positions, world.velocities)
         if referee.finished:
             break
@@ -138,7 +144,7 @@ class Trainer:
                  planner_config: PlannerConfig | None = None):
         torch.set_num_threads(1)
         self.setup = setup
-        base = settings or load_lmpg_settings()
+        base = settings or load_lmpg_settings(setup.config)
         tr = base.training
         tr = replace(tr, epochs=setup.epochs or tr.epochs, episodes_per_epoch=setup.episodes or tr.episodes_per_epoch,
                      learning_rate=setup.learning_rate or tr.learning_rate,
@@ -148,11 +154,12 @@ class Trainer:
         self.rules = load_rules(setup.speed)
         self.tracks = [load_track(name) for name in setup.tracks]
         self.world_cfg = load_world_config()
-        shape = NetworkShape(self.settings.network.hidden, self.settings.network.output_gain)
+        shape = self.settings.network.shape()
         self.game = LMPGGame(self.tracks, self.rules, self.config, shape, setup.seed)
         self.optimizers = [torch.optim.Adam(self.game.parameters(i), lr=tr.learning_rate) for i in range(2)]
         self.rng = np.random.default_rng(setup.seed)
         self.epoch = 0
+        self.steps = 0  # gradient steps so far
         self.history: list[dict] = []
         self.out = Path(setup.out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -170,15 +177,19 @@ class Trainer:
         for m in range(tr.episodes_per_epoch):
             tid = m % len(self.tracks)
             data[tid] += rollout(self.tracks[tid], self.game, policy, self.world_cfg, self.rng, tr)
+        for m in range(tr.start_states_per_epoch):
+            tid = m % len(self.tracks)
+            data[tid].append(sample_game_state(self.tracks[tid], self.game, tr, self.rng))
         return data
 
     def update(self, data) -> tuple[np.ndarray, int]:
         tr = self.settings.training
         batches = []
-        for tid, states in enumerate(data):
-            order = self.rng.permutation(len(states))
-            for a in range(0, len(order), tr.batch_size):
-                batches.append((tid, order[a:a + tr.batch_size]))
+        for _ in range(tr.passes_per_epoch):
+            for tid, states in enumerate(data):
+                order = self.rng.permutation(len(states))
+                for a in range(0, len(order), tr.batch_size):
+                    batches.append((tid, order[a:a + tr.batch_size]))
         self.rng.shuffle(batches)
         costs, steps = [], 0
         for tid, idx in batches:
@@ -186,13 +197,22 @@ class Trainer:
                 continue
             states = np.stack([data[tid][j][0] for j in idx])
             attacker = np.array([data[tid][j][1] for j in idx])
-            us = self.game.strategies(tid, states, attacker)
+            us, residual = self.game.strategies(tid, states, attacker, with_residual=True)
             losses = self.game.losses(tid, states, attacker, us)
             for opt in self.optimizers:
                 opt.zero_grad()
-            losses.mean(0).sum().backward()  # each network receives grad of its own J^i only (Eq. 8)
-            for opt in self.optimizers:
+            # each network receives the gradient of its own J^i only (Eq. 8); see game.py for the residual
+            weighted = losses
+            if tr.loss_scale > 0:  # a state whose cost exceeds loss_scale counts as if it were loss_scale
+                weighted = losses / torch.clamp(losses.detach().abs() / tr.loss_scale, min=1.0)
+            (weighted + tr.projection_weight * residual).mean(0).sum().backward()
+            lr = tr.learning_rate * min(1.0, (self.steps + 1) / max(tr.warmup_steps, 1))
+            for i, opt in enumerate(self.optimizers):
+                torch.nn.utils.clip_grad_norm_(self.game.parameters(i), tr.max_grad_norm)
+                for group in opt.param_groups:
+                    group["lr"] = lr
                 opt.step()
+            self.steps += 1
             costs.append(losses.detach().mean(0).numpy())
             steps += 1
         return (np.mean(costs, axis=0) if costs else np.full(2, np.nan)), steps
@@ -235,7 +255,10 @@ class Trainer:
         start_epoch = self.epoch
         bar = tqdm(range(start_epoch, tr.epochs), desc="epochs", disable=self.setup.quiet, initial=start_epoch,
                    total=tr.epochs)
+        started = time.perf_counter()
         for _ in bar:
+            if self.setup.time_limit_min is not None and time.perf_counter() - started > 60 * self.setup.time_limit_min:
+                break
             t0 = time.perf_counter()
             data = self.collect()
             t1 = time.perf_counter()
@@ -261,6 +284,9 @@ class Trainer:
             bar.set_postfix(val0=f"{val[0]:.1f}", val1=f"{val[1]:.1f}", steps_s=row["steps_per_s"])
         if writer is not None:
             writer.close()
+        if tr.eval_every and tr.eval_races and self.history and "eval_races" not in self.history[-1]:
+            self.history[-1].update(self.evaluate())  # the final checkpoint is always evaluated
+            self._write_metrics()
         return self.history
 
     # ------------------------------------------------------------------ files
@@ -269,10 +295,10 @@ class Trainer:
             "format": 1,
             "networks": [net.state_dict() for net in self.game.nets],
             "optimizers": [opt.state_dict() for opt in self.optimizers],
-            "network": {"hidden": list(self.settings.network.hidden),
-                        "output_gain": self.settings.network.output_gain},
+            "network": to_mapping(self.settings.network),
             "horizon": self.game.model.horizon,
             "epoch": self.epoch,
+            "steps": self.steps,
             "rng": self.rng.bit_generator.state,
             "setup": asdict(self.setup),
             "lmpg_settings": to_mapping(self.settings),
@@ -296,6 +322,7 @@ class Trainer:
         for opt, state in zip(self.optimizers, data["optimizers"], strict=True):
             opt.load_state_dict(state)
         self.epoch = int(data["epoch"])
+        self.steps = int(data.get("steps", 0))
         self.rng.bit_generator.state = data["rng"]
         self.history = list(data.get("history", []))
 
@@ -318,8 +345,15 @@ def _tensorboard(folder: Path):
 
 def main_train(args) -> int:
     setup = TrainSetup(tuple(args.tracks), args.speed, args.seed, args.out, args.resume, args.epochs, args.episodes,
-                       args.lr, args.eval_every, args.quiet)
-    trainer = Trainer(setup)
+                       args.lr, args.eval_every, args.quiet, args.config, args.time_limit_min)
+    try:
+        trainer = Trainer(setup)
+    except ConfigError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except (KeyError, FileNotFoundError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     started = time.perf_counter()
     history = trainer.run()
     wall = time.perf_counter() - started

@@ -54,8 +54,26 @@ def planner_names() -> list[str]:
     return sorted(set(_BUILTIN) | set(_REGISTERED))
 
 
+def is_planner_name(name: str) -> bool:
+    """A known planner, or ``lmpg@PATH`` / ``lmpg_gen@PATH`` (checked when built)."""
+    base, sep, _ = name.partition("@")
+    return name in planner_names() or (bool(sep) and base in ("lmpg", "lmpg_gen"))
+
+
 def make_planner(name: str, ctx: PlannerContext) -> Planner:
-    """Build the planner ``name``; ``KeyError`` with the list of known names if there is none."""
+    """Build the planner ``name``; ``KeyError`` with the list of known names if there is none.
+
+    ``lmpg@PATH`` is LMPG with the checkpoint at PATH instead of the shipped model (any training checkpoint).
+    """
+    base, sep, path = name.partition("@")
+    if sep and base in ("lmpg", "lmpg_gen"):
+        from pathlib import Path
+
+        from planners.lmpg.planner import LMPGPlanner
+
+        if not Path(path).is_file():
+            raise KeyError(f"planner {name!r}: no checkpoint at {path}")
+        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, Path(path), name)
     if name in _REGISTERED:
         return _REGISTERED[name](ctx)
     if name in _BUILTIN:

@@ -2,21 +2,17 @@
 
 Every evaluation of the cost (SQP line searches, the game's ``F`` and ``J``) needs the spline's value and three
 derivatives at each stage's ``theta``. In numpy that is ~15 array operations of a few elements, ~30-50 us; this
-kernel does it in a loop in C (~2 us plus the call). Compiled once with the system C compiler and cached beside
-the CasADi libraries (``planners.casadi_fast.cache_dir``); without a compiler the numpy path is used.
+kernel does it in a loop in C (~2 us plus the call), compiled once and cached (``planners.c_kernel``); without
+a compiler the numpy path is used.
 """
 
 from __future__ import annotations
 
 import ctypes
-import hashlib
-import os
-import shutil
-import subprocess
-import tempfile
-from pathlib import Path
 
 import numpy as np
+
+from planners.c_kernel import load_c_kernel
 
 _SOURCE = r"""
 #include <math.h>
@@ -53,25 +49,8 @@ def _load():
     if _tried:
         return _lib
     _tried = True
-    from planners.casadi_fast import COMPILE_FLAGS, cache_dir
-
-    compiler = shutil.which(os.environ.get("CC", "gcc")) or shutil.which("cc")
-    if compiler is None:
-        return None
-    digest = hashlib.sha256((_SOURCE + " ".join(COMPILE_FLAGS)).encode()).hexdigest()[:20]
-    out = cache_dir() / f"track_taylor_{digest}.so"
-    try:
-        if not out.exists():
-            out.parent.mkdir(parents=True, exist_ok=True)
-            with tempfile.TemporaryDirectory(dir=out.parent) as tmp:
-                src = Path(tmp) / "track_taylor.c"
-                src.write_text(_SOURCE)
-                lib = Path(tmp) / out.name
-                subprocess.run([compiler, *COMPILE_FLAGS, str(src), "-o", str(lib), "-lm"], check=True,
-                               capture_output=True)
-                os.replace(lib, out)
-        lib = ctypes.CDLL(str(out))
-    except (OSError, subprocess.CalledProcessError):
+    lib = load_c_kernel("track_taylor", _SOURCE)
+    if lib is None:
         return None
     fn = lib.track_taylor
     # Raw pointers: ndpointer's per-call checks cost more than the kernel itself.

@@ -60,14 +60,14 @@ class _StageKernels:
 
 class _StageCostFn(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, xs, us, kernels, p_opp, weights):  # noqa: D102 - torch API
+    def forward(ctx, xs, us, kernels, p_opp, weights):
         values, gx, gu = kernels.evaluate(xs.detach().numpy(), us.detach().numpy(), p_opp, weights,
                                           with_gradient=True)
         ctx.save_for_backward(torch.as_tensor(gx), torch.as_tensor(gu))
         return torch.as_tensor(values)
 
     @staticmethod
-    def backward(ctx, grad_out):  # noqa: D102
+    def backward(ctx, grad_out):
         gx, gu = ctx.saved_tensors
         return grad_out[:, None] * gx, grad_out[:, None] * gu, None, None, None
 

@@ -1,10 +1,11 @@
 """The observation ``H^i`` of paper Eq. 6 — what each LMPG network sees.
 
-``H^i = [p^-i, v^-i, tau^i_{1..3}, p^i, v^i, a^i, v_theta^i, is_attacker]``, 26 numbers:
+``H^i = [p^-i, v^-i, tau^i_{1..n}, p^i, v^i, a^i, v_theta^i, is_attacker]``, in this order:
 
 * the opponent's position (3) and velocity (3),
-* three centre-line points 0.75, 1.5 and 2.25 m ahead of the ego's progress (9),
+* ``n`` centre-line points 0.75 m apart ahead of the ego's progress (3 n; the paper: n = 3),
 * the ego's position relative to its own centre-line point (3) — the contouring and lag offsets,
+* optionally the ego's position in the arena (3, world frame, the paper's ``p^i``; see below),
 * the ego's velocity (3) and acceleration (3), its progress rate ``v_theta`` (1), and its role (1, attacker = 1),
 
 every vector in the **ego frame**: origin at the ego's position, x along the horizontal direction of the track
@@ -15,18 +16,22 @@ not symmetric: the thrust limits allow 5 m/s^2 up and 7 m/s^2 down, so the polic
 (3) the track's tangent rather than the drone's velocity defines the heading, because it exists at rest and turns
 smoothly. A point mass has no body frame of its own to use.
 
-The paper lists the ego position itself; we give its offset from the centre line, which is the part of it that
-matters to the cost and does not tie the policy to one arena position. Vectors are scaled to order one.
+The paper lists the ego position itself. Its offset from the centre line is what matters to the cost and does not
+tie the policy to one arena, so it is always there; the arena position is an option (``world_position``) for a
+track-specific policy. Three points reach 2.25 m, a third of what the 2 s horizon covers at 3 m/s, so past them
+a policy can only guess the track (or recall it from the arena position): ``lookahead_points`` extends the row
+at the paper's spacing (:class:`ObservationSpec`; ``configs/lmpg.yaml`` says which the shipped models use).
+Vectors are scaled to order one.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 
 from planners.track import Track
 
-N_OBS = 26
-LOOKAHEAD_M = (0.75, 1.5, 2.25)
 _SCALE_POS = 1.0 / 2.0    # m -> ~1
 _SCALE_VEL = 1.0 / 3.0    # m/s -> ~1
 _SCALE_ACC = 1.0 / 8.0    # m/s^2 -> ~1
@@ -34,30 +39,56 @@ _SCALE_ACC = 1.0 / 8.0    # m/s^2 -> ~1
 
 def ego_frames(track: Track, progress: np.ndarray) -> np.ndarray:
     """Rotation matrices (B, 3, 3) whose rows are the ego frame's axes (x, y, z) in world coordinates."""
-    t = track.tangent(np.asarray(progress, dtype=float))
-    t = np.atleast_2d(t)
+    return _frames_from_tangents(np.atleast_2d(track.tangent(np.asarray(progress, dtype=float))))
+
+
+def _frames_from_tangents(t: np.ndarray) -> np.ndarray:
     heading = t.copy()
     heading[:, 2] = 0.0
     norm = np.linalg.norm(heading, axis=1, keepdims=True)
     # A vertical tangent has no heading: keep the world's x then (no shipped track has one).
     heading = np.where(norm > 1e-9, heading / np.maximum(norm, 1e-12), np.array([1.0, 0.0, 0.0]))
+    side = np.stack([-heading[:, 1], heading[:, 0], np.zeros(len(heading))], axis=1)  # up x heading
     up = np.broadcast_to(np.array([0.0, 0.0, 1.0]), heading.shape)
-    side = np.cross(up, heading)
     return np.stack([heading, side, up], axis=1)
 
 
-def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.ndarray) -> np.ndarray:
-    """Encodings (B, 26) for egos ``ego`` (B, 11) (planner-model states: p, v, a, theta, v_theta) against
-    opponents ``opp`` (B, 11), or None (a time trial: the opponent is placed 100 m ahead, at rest)."""
+@dataclass(frozen=True)
+class ObservationSpec:
+    """Which observation a network sees (stored with every checkpoint)."""
+
+    lookahead_points: int = 3       # centre-line points ahead (paper: 3)
+    spacing_m: float = 0.75         # between them (paper: 0.75 m)
+    world_position: bool = False    # also the ego's arena position (paper's p^i)
+
+    def __post_init__(self):
+        if self.lookahead_points < 1 or self.spacing_m <= 0:
+            raise ValueError("lookahead_points must be >= 1 and spacing_m > 0")
+
+    @property
+    def size(self) -> int:
+        return 6 + 3 * self.lookahead_points + 3 + 3 * self.world_position + 8
+
+
+PAPER = ObservationSpec()
+
+
+def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.ndarray,
+           spec: ObservationSpec = PAPER) -> np.ndarray:
+    """Encodings (B, ``spec.size``) for egos ``ego`` (B, 11) (planner-model states: p, v, a, theta, v_theta)
+    against opponents ``opp`` (B, 11), or None (a time trial: the opponent is placed 100 m ahead, at rest)."""
     ego = np.atleast_2d(ego)
     b = ego.shape[0]
-    rot = ego_frames(track, ego[:, 9])
+    n = spec.lookahead_points
+    # one C call for the centre line at the ego's progress (position, tangent) and the n points ahead
+    rows = track.taylor_rows((ego[:, 9:10] + spec.spacing_m * np.arange(n + 1)).ravel()).reshape(b, n + 1, 13)
+    rot = _frames_from_tangents(rows[:, 0, 4:7])  # the heading needs only the tangent's direction
     p, v, a = ego[:, 0:3], ego[:, 3:6], ego[:, 6:9]
 
     def to_ego(vec):  # world vectors (B, 3) -> ego frame
         return np.einsum("bij,bj->bi", rot, vec)
 
-    out = np.empty((b, N_OBS))
+    out = np.empty((b, spec.size))
     if opp is None:
         opp_p_rel = np.tile([100.0, 0.0, 0.0], (b, 1))
         opp_v = np.zeros((b, 3))
@@ -67,11 +98,17 @@ def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.n
         opp_v = to_ego(opp[:, 3:6])
     out[:, 0:3] = opp_p_rel * _SCALE_POS
     out[:, 3:6] = opp_v * _SCALE_VEL
-    for j, ahead in enumerate(LOOKAHEAD_M):
-        out[:, 6 + 3 * j:9 + 3 * j] = to_ego(track.position(ego[:, 9] + ahead) - p) * _SCALE_POS
-    out[:, 15:18] = to_ego(p - track.position(ego[:, 9])) * _SCALE_POS
-    out[:, 18:21] = to_ego(v) * _SCALE_VEL
-    out[:, 21:24] = to_ego(a) * _SCALE_ACC
-    out[:, 24] = ego[:, 10] * _SCALE_VEL
-    out[:, 25] = np.asarray(attacker, dtype=float).reshape(b)
+    points = rows[:, :, 1:4] - p[:, None, :]                           # own centre-line point, then n ahead
+    local = np.einsum("bij,bkj->bki", rot, points) * _SCALE_POS
+    out[:, 6:6 + 3 * n] = local[:, 1:].reshape(b, 3 * n)
+    col = 6 + 3 * n
+    out[:, col:col + 3] = -local[:, 0]
+    col += 3
+    if spec.world_position:
+        out[:, col:col + 3] = p * _SCALE_POS
+        col += 3
+    out[:, col:col + 3] = to_ego(v) * _SCALE_VEL
+    out[:, col + 3:col + 6] = to_ego(a) * _SCALE_ACC
+    out[:, col + 6] = ego[:, 10] * _SCALE_VEL
+    out[:, col + 7] = np.asarray(attacker, dtype=float).reshape(b)
     return out

@@ -7,6 +7,12 @@ strategies (MLP -> reference inputs -> trajectory-optimisation layer), and each 
 which enters as data: ``loss = mean J^0(U^0; X^1) + mean J^1(U^1; X^0)`` with the opponents' trajectories
 detached, so that one backward pass gives each network exactly ``grad_{W^i} J^i`` (Eq. 8).
 
+Where a network's reference ``u_hat`` lies beyond a limit, the layer's output does not move with it (its
+derivative there is zero): a network that drifts out there stops learning. Training therefore adds
+``projection_weight * |(u_hat - U) / limit|^2`` to each player's loss. It is zero for every reference the layer
+leaves unchanged, so it does not change which strategies are optimal: ``u_hat = U*`` attains ``J^i(U*)`` with no
+penalty; it only points references that overshoot back towards the feasible set.
+
 Game states are ``(B, 2, 11)`` planner-model states of players 0 and 1 and ``attacker`` (B,), the index of the
 attacking player. Players are symmetric: roles are drawn at random, and a network learns both roles (the
 attacker flag is part of its observation).
@@ -33,6 +39,7 @@ class LMPGGame:
         self.tracks = tracks
         self.rules = rules
         self.config = config
+        self.observation = shape.observation
         self.model: PointMassModel = config.point_mass()
         self.limits = config.actuation_limits(rules)
         k = self.model.horizon
@@ -43,21 +50,27 @@ class LMPGGame:
         self.costs = [RacingCost(track, config.cost, k) for track in tracks]
         self.batch_costs = [BatchRacingCost(cost, self.model) for cost in self.costs]
         self.r_col = config.planned_collision_radius(rules)
+        self._limit = torch.as_tensor(self.limits.input_bounds()[1])
 
     def planned_speed(self, attacker_flags: np.ndarray) -> np.ndarray:
         return np.where(attacker_flags, self.config.planned_speed(self.rules, True),
                         self.config.planned_speed(self.rules, False))
 
-    def strategies(self, track_id: int, states: np.ndarray, attacker: np.ndarray, relax: float = 0.0):
-        """Both players' inputs ``U`` (B, 2, K, 4) (torch, differentiable in the networks' weights)."""
+    def strategies(self, track_id: int, states: np.ndarray, attacker: np.ndarray, relax: float = 0.0,
+                   with_residual: bool = False):
+        """Both players' inputs ``U`` (B, 2, K, 4) (torch, differentiable in the networks' weights); with
+        ``with_residual`` also each player's ``|(u_hat - U) / limit|^2`` (B, 2)."""
         track = self.tracks[track_id]
-        out = []
+        out, residual = [], []
         for i in range(2):
-            obs = encode(track, states[:, i], states[:, 1 - i], attacker == i)
+            obs = encode(track, states[:, i], states[:, 1 - i], attacker == i, self.observation)
             u_hat = self.nets[i](torch.as_tensor(obs))
             bounds = channel_bounds(self.limits, self.model.dt, self.model.horizon, states[:, i], relax)
-            out.append(self.layer(u_hat, bounds))
-        return torch.stack(out, dim=1)
+            u = self.layer(u_hat, bounds)
+            out.append(u)
+            residual.append((((u_hat - u) / self._limit) ** 2).sum((1, 2)))
+        us = torch.stack(out, dim=1)
+        return (us, torch.stack(residual, dim=1)) if with_residual else us
 
     def losses(self, track_id: int, states: np.ndarray, attacker: np.ndarray, us: torch.Tensor) -> torch.Tensor:
         """``J^i`` (B, 2) of each player's strategy against the other's (detached) trajectory."""

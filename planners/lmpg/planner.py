@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from planners.dynamics import NU
-from planners.lmpg.encoding import encode
+from planners.lmpg.encoding import ObservationSpec, encode
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
 from planners.plan import Observation, Plan, PlanStatus, initial_state
@@ -42,7 +42,11 @@ def model_path(name: str) -> Path:
 def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
     """The two players' networks of a checkpoint and its metadata."""
     data = torch.load(path, map_location="cpu", weights_only=False)
-    shape = NetworkShape(tuple(data["network"]["hidden"]), float(data["network"]["output_gain"]))
+    net_cfg = data["network"]
+    obs = net_cfg.get("observation") or {}
+    spec = ObservationSpec(int(obs.get("lookahead_points", 3)), float(obs.get("spacing_m", 0.75)),
+                           bool(obs.get("world_position", False)))
+    shape = NetworkShape(tuple(net_cfg["hidden"]), float(net_cfg["output_gain"]), spec)
     if int(data["horizon"]) != horizon:
         raise ValueError(f"{path}: trained for a horizon of {data['horizon']} stages, the planner has {horizon}")
     nets = []
@@ -61,6 +65,7 @@ class LMPGPlanner:
         self.model = config.point_mass()
         self.limits = config.actuation_limits(rules)
         nets, self.meta = load_networks(checkpoint, self.model.horizon)
+        self.observation = nets[0].observation
         self._mlps = [NumpyMLP(net) for net in nets]
         self._project = [ChannelProjector(self.limits, self.model.dt, self.model.horizon) for _ in range(2)]
         self.relax = relax
@@ -71,7 +76,8 @@ class LMPGPlanner:
 
     def strategy(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool) -> np.ndarray | None:
         """Inputs (K, 4) of network ``slot`` for the ego state against the opponent state (planner-model states)."""
-        obs = encode(self.track, ego[None], None if opp is None else opp[None], np.array([attacker]))[0]
+        obs = encode(self.track, ego[None], None if opp is None else opp[None], np.array([attacker]),
+                     self.observation)[0]
         return self._project[slot](self._mlps[slot](obs), ego, self.relax)
 
     def plan(self, obs: Observation) -> Plan:

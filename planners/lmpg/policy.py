@@ -1,13 +1,16 @@
 """LMPG's networks: an MLP per player from the observation ``H^i`` to reference inputs ``u_hat`` over the horizon.
 
-``u_hat = scale * tanh-MLP(H^i)``, with ``scale`` the input limits times ``output_gain`` so that the reference can
-ask for (a little more than) full jerk; the trajectory-optimisation layer then finds the feasible strategy
-closest to it. Training runs the torch module; the planner runs :class:`NumpyMLP`, the same weights in plain
+``u_hat = scale * MLP(H^i)`` (tanh hidden layers, a linear output), with ``scale`` the input limits times
+``output_gain``; the trajectory-optimisation layer then finds the feasible strategy closest to it. The output
+is linear, not squashed: where a reference lies beyond a limit the projection's derivative is zero, and a
+saturated tanh would add a second flat region the training cannot leave (``planners.lmpg.game`` pulls such
+references back instead). Training runs the torch module; the planner runs :class:`NumpyMLP`, the same weights in plain
 numpy (no autograd, one thread: ~15 us for a 26-256-256-80 network).
 """
 
 from __future__ import annotations
 
+import itertools
 from dataclasses import dataclass
 
 import numpy as np
@@ -15,13 +18,14 @@ import torch
 from torch import nn
 
 from planners.dynamics import NU, ActuationLimits
-from planners.lmpg.encoding import N_OBS
+from planners.lmpg.encoding import PAPER, ObservationSpec
 
 
 @dataclass(frozen=True)
 class NetworkShape:
     hidden: tuple[int, ...]
     output_gain: float     # u_hat can reach output_gain x the input limits
+    observation: ObservationSpec = PAPER
 
 
 def output_scale(limits: ActuationLimits, gain: float) -> np.ndarray:
@@ -30,14 +34,15 @@ def output_scale(limits: ActuationLimits, gain: float) -> np.ndarray:
 
 
 class PolicyNet(nn.Module):
-    """``(B, 26) -> (B, K, 4)`` reference inputs, float64."""
+    """``(B, n_obs) -> (B, K, 4)`` reference inputs, float64."""
 
     def __init__(self, horizon: int, shape: NetworkShape, scale: np.ndarray, generator: torch.Generator):
         super().__init__()
         self.horizon = horizon
-        sizes = (N_OBS, *shape.hidden)
+        self.observation = shape.observation
+        sizes = (shape.observation.size, *shape.hidden)
         layers: list[nn.Module] = []
-        for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        for a, b in itertools.pairwise(sizes):
             layers += [nn.Linear(a, b, dtype=torch.float64), nn.Tanh()]
         last = nn.Linear(sizes[-1], horizon * NU, dtype=torch.float64)
         layers.append(last)
@@ -53,7 +58,7 @@ class PolicyNet(nn.Module):
             last.bias.zero_()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return (torch.tanh(self.body(obs)) * self.scale).reshape(-1, self.horizon, NU)
+        return (self.body(obs) * self.scale).reshape(-1, self.horizon, NU)
 
 
 class NumpyMLP:
@@ -70,4 +75,4 @@ class NumpyMLP:
         for w, b in self.layers[:-1]:
             h = np.tanh(w @ h + b)
         w, b = self.layers[-1]
-        return (np.tanh(w @ h + b) * self.scale).reshape(self.horizon, NU)
+        return ((w @ h + b) * self.scale).reshape(self.horizon, NU)

@@ -13,9 +13,12 @@ constrained by itself. The QP therefore splits exactly into four independent 20-
 which this module solves for a whole batch at once in torch:
 
 * forward: a batched primal-dual interior-point method (Mehrotra predictor-corrector) to ``1e-10``;
-* backward: implicit differentiation of the KKT conditions (as OptNet, Amos & Kolter 2017): with the final
-  iterate's ``M = I + G^T diag(lambda / s) G``, ``dL/du_hat = M^-1 dL/du`` — one more solve with the
-  Cholesky factor of the last Newton system.
+* backward: implicit differentiation of the KKT conditions at the solution (as OptNet, Amos & Kolter 2017),
+  exactly on its active set. With Q = I the derivative ``du*/du_hat`` is the orthogonal projection onto the
+  directions the active constraints leave free, and for this G it has a closed form (:func:`active_projection`):
+  inputs at their bound are frozen, and between two stages whose accumulated value is at its bound the free
+  inputs may only move with zero sum — O(K) per channel, no factorisation. (The interior point's own Newton
+  matrix ``I + G^T diag(lambda/s) G`` only approximates it, by ~ s/lambda, too coarsely for the tests.)
 
 For one state at a time (the planner's inference) :class:`ChannelProjector` solves the same four QPs with the
 exact active-set solver of ``planners.qp``.
@@ -29,6 +32,7 @@ import numpy as np
 import torch
 
 from planners.dynamics import NU, ActuationLimits
+from planners.lmpg import channel_qp_kernel
 from planners.qp import DenseQP
 
 CHANNEL_STATES = (6, 7, 8, 10)  # the state each input channel drives: a_x, a_y, a_z, v_theta
@@ -76,7 +80,7 @@ def _cumulation(dt: float, horizon: int) -> np.ndarray:
 def _pdip(u_hat: torch.Tensor, g: torch.Tensor, h: torch.Tensor, tol: float = 1e-10, max_iter: int = 50):
     """Solve min 1/2 |u - u_hat|^2 s.t. G u <= h for a batch: u_hat (N, n), G (m, n), h (N, m).
 
-    Returns the solution, slacks, multipliers and the Cholesky factor of the final ``I + G^T D G``.
+    Returns the solution, slacks and multipliers.
     """
     n_batch, n = u_hat.shape
     m = g.shape[0]
@@ -87,7 +91,6 @@ def _pdip(u_hat: torch.Tensor, g: torch.Tensor, h: torch.Tensor, tol: float = 1e
     u = torch.zeros_like(u_hat)
     s = torch.clamp(h - u @ gt, min=1.0)
     lam = torch.ones(n_batch, m, dtype=u_hat.dtype)
-    chol = None
     scale = 1.0 + torch.maximum(u_hat.abs().amax(1, keepdim=True), h.abs().amax(1, keepdim=True))
     for _ in range(max_iter):
         r_dual = u - u_hat + lam @ g                     # Q u + p + G^T lam   (Q = I, p = -u_hat)
@@ -100,7 +103,7 @@ def _pdip(u_hat: torch.Tensor, g: torch.Tensor, h: torch.Tensor, tol: float = 1e
         d = torch.where(done, 1.0, lam / s)  # converged rows do not move: keep their matrix benign
         chol = _cholesky(eye + torch.matmul(gt[None] * d[:, None, :], g))
 
-        def solve_direction(r_d, r_p, r_c):
+        def solve_direction(r_d, r_p, r_c, lam=lam, s=s, chol=chol):
             # Newton on [u, s, lam] (du + G^T dlam = -r_d, G du + ds = -r_p, lam ds + s dlam = r_c), reduced to
             # (I + G^T D G) du = -r_d - G^T (r_c + lam r_p) / s
             rhs = -r_d - ((r_c + lam * r_p) / s) @ g
@@ -120,9 +123,34 @@ def _pdip(u_hat: torch.Tensor, g: torch.Tensor, h: torch.Tensor, tol: float = 1e
         u = u + alpha * du
         s = s + alpha * ds
         lam = lam + alpha * dlam
-    d = (lam / s).clamp(max=_D_MAX)
-    chol = _cholesky(eye + torch.matmul(gt[None] * d[:, None, :], g))
-    return u, s, lam, chol
+    return u, s, lam
+
+
+def _active(s: torch.Tensor, lam: torch.Tensor) -> torch.Tensor:
+    """The constraints the interior point's solution holds: multiplier above slack (both tend to their limits,
+    one to zero, as mu -> 0; a constraint with both ~0 is degenerate, where either choice is a valid
+    one-sided derivative)."""
+    return lam > s
+
+
+def active_projection(g: torch.Tensor, frozen: torch.Tensor, pinned: torch.Tensor) -> torch.Tensor:
+    """Project ``g`` (N, K) onto {du : du_k = 0 where ``frozen``, sum_{j<=k} du_j = 0 where ``pinned``}.
+
+    ``frozen`` (N, K) marks inputs at a bound, ``pinned`` (N, K) stages whose accumulated input is at a bound.
+    The pinned stages cut the horizon into segments; the cumulative constraints say each segment that ends at a
+    pinned stage has zero sum, so the constraint sets of different segments have disjoint supports and the
+    projection is separable: in a closed segment the free entries lose their mean, frozen entries become 0.
+    """
+    frozen = frozen.to(torch.bool)
+    pinned_i = pinned.to(torch.int64)
+    seg = torch.cumsum(pinned_i, 1) - pinned_i                        # segment of stage k: pinned stages before it
+    closed = seg < pinned_i.sum(1, keepdim=True)                      # the segment ends at a pinned stage
+    free = (~frozen).to(g.dtype)
+    n_seg = g.shape[1] + 1
+    total = torch.zeros(g.shape[0], n_seg, dtype=g.dtype).scatter_add_(1, seg, g * free)
+    count = torch.zeros(g.shape[0], n_seg, dtype=g.dtype).scatter_add_(1, seg, free)
+    mean = torch.gather(total / count.clamp(min=1.0), 1, seg)
+    return torch.where(frozen, torch.zeros_like(g), g - torch.where(closed, mean, torch.zeros_like(g)))
 
 
 def _cholesky(mat: torch.Tensor) -> torch.Tensor:
@@ -143,17 +171,19 @@ def _step_to_boundary(s, ds, lam, dlam):
 
 
 class _ChannelQP(torch.autograd.Function):
+    """Dense formulation: G = [I; -I; L; -L] (the layout of ``TrajectoryQPLayer.g``)."""
+
     @staticmethod
-    def forward(ctx, u_hat, g, h):  # noqa: D102 - torch API
-        u, _, _, chol = _pdip(u_hat.detach(), g, h)
-        ctx.save_for_backward(chol)
+    def forward(ctx, u_hat, g, h):
+        u, s, lam = _pdip(u_hat.detach(), g, h)
+        act = _active(s, lam).reshape(u.shape[0], 4, u.shape[1])
+        ctx.save_for_backward(act[:, 0] | act[:, 1], act[:, 2] | act[:, 3])
         return u
 
     @staticmethod
-    def backward(ctx, grad_u):  # noqa: D102
-        (chol,) = ctx.saved_tensors
-        grad = torch.cholesky_solve(grad_u.unsqueeze(-1), chol).squeeze(-1)
-        return grad, None, None
+    def backward(ctx, grad_u):
+        frozen, pinned = ctx.saved_tensors
+        return active_projection(grad_u, frozen, pinned), None, None
 
 
 # ----------------------------------------------------------------------------- tridiagonal interior point
@@ -200,7 +230,7 @@ def _pdip_cumulative(u_hat, u_lo, u_hi, y_lo, y_hi, tol: float = 1e-9, max_iter:
     """min 1/2 |D y - u_hat|^2 s.t. y_lo <= y <= y_hi, u_lo <= D y <= u_hi, batched (N, n) — the channel QP
     in cumulated inputs ``y = cumsum(u)``, where its Newton matrices are tridiagonal.
 
-    Returns ``u = D y`` and the final Newton matrix's factorisation (for the backward pass).
+    Returns ``u = D y`` and the masks of the active input bounds and accumulated-input bounds.
     """
     y = torch.zeros_like(u_hat)
     bounds = [y_hi, -y_lo, u_hi, -u_lo]
@@ -231,7 +261,7 @@ def _pdip_cumulative(u_hat, u_lo, u_hi, y_lo, y_hi, tol: float = 1e-9, max_iter:
         d = [torch.where(done, 1.0, (lj / sj).clamp(max=_D_MAX)) for lj, sj in zip(lam, s, strict=True)]
         fac = _Tridiagonal(1.0 + d[2] + d[3], d[0] + d[1])
 
-        def direction(r_c, fac=fac, r_prim=r_prim, r_dual=r_dual):
+        def direction(r_c, fac=fac, r_prim=r_prim, r_dual=r_dual, lam=lam, s=s):
             rhs = -r_dual - g_t([(rc + lj * rp) / sj for rc, lj, rp, sj in zip(r_c, lam, r_prim, s, strict=True)])
             dy = fac.solve(rhs)
             gdy = g_apply(dy)
@@ -251,8 +281,8 @@ def _pdip_cumulative(u_hat, u_lo, u_hi, y_lo, y_hi, tol: float = 1e-9, max_iter:
         y = torch.where(done, y, y + alpha * dy)
         s = [torch.where(done, sj, sj + alpha * dsj) for sj, dsj in zip(s, ds, strict=True)]
         lam = [torch.where(done, lj, lj + alpha * dlj) for lj, dlj in zip(lam, dl, strict=True)]
-    d = [(lj / sj).clamp(max=_D_MAX) for lj, sj in zip(lam, s, strict=True)]
-    return _diff(y), _Tridiagonal(1.0 + d[2] + d[3], d[0] + d[1])
+    act = [_active(sj, lj) for sj, lj in zip(s, lam, strict=True)]
+    return _diff(y), act[2] | act[3], act[0] | act[1]
 
 
 def _step_multi(s, ds, lam, dl):
@@ -262,15 +292,35 @@ def _step_multi(s, ds, lam, dl):
 
 class _CumulativeQP(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, u_hat, u_lo, u_hi, y_lo, y_hi):  # noqa: D102 - torch API
-        u, fac = _pdip_cumulative(u_hat.detach(), u_lo, u_hi, y_lo, y_hi)
-        ctx.fac = fac
+    def forward(ctx, u_hat, u_lo, u_hi, y_lo, y_hi):
+        u, frozen, pinned = _pdip_cumulative(u_hat.detach(), u_lo, u_hi, y_lo, y_hi)
+        ctx.save_for_backward(frozen, pinned)
         return u
 
     @staticmethod
-    def backward(ctx, grad_u):  # noqa: D102
-        # u* = D y*, dy*/du_hat = M^-1 D^T: the gradient is D M^-1 D^T grad_u
-        return _diff(ctx.fac.solve(_diff_t(grad_u))), None, None, None, None
+    def backward(ctx, grad_u):
+        frozen, pinned = ctx.saved_tensors
+        return active_projection(grad_u, frozen, pinned), None, None, None, None
+
+
+class _KernelQP(torch.autograd.Function):
+    """The same interior point in C (``channel_qp_kernel``), polished to the exact active-set solution."""
+
+    @staticmethod
+    def forward(ctx, u_hat, u_lo, u_hi, y_lo, y_hi):
+        u, frozen, pinned, converged = channel_qp_kernel.solve_channels(
+            u_hat.detach().numpy(), u_lo.numpy(), u_hi.numpy(), y_lo.numpy(), y_hi.numpy())
+        if not converged.all():  # rare: those rows go through the torch implementation
+            bad = torch.as_tensor(~converged)
+            u_t, fr_t, pi_t = _pdip_cumulative(u_hat.detach()[bad], u_lo[bad], u_hi[bad], y_lo[bad], y_hi[bad])
+            u[~converged], frozen[~converged], pinned[~converged] = u_t.numpy(), fr_t.numpy(), pi_t.numpy()
+        ctx.save_for_backward(torch.as_tensor(frozen), torch.as_tensor(pinned))
+        return torch.as_tensor(u)
+
+    @staticmethod
+    def backward(ctx, grad_u):
+        frozen, pinned = ctx.saved_tensors
+        return active_projection(grad_u, frozen, pinned), None, None, None, None
 
 
 class TrajectoryQPLayer:
@@ -291,33 +341,53 @@ class TrajectoryQPLayer:
         rows = np.concatenate([u_hi, -u_lo, bounds.hi, -bounds.lo], axis=2)   # (B, 4, 4K)
         return torch.as_tensor(rows.reshape(b * NU, 4 * k).copy())
 
-    def __call__(self, u_hat: torch.Tensor, bounds: ChannelBounds, method: str = "tridiagonal") -> torch.Tensor:
+    def __call__(self, u_hat: torch.Tensor, bounds: ChannelBounds, method: str = "auto") -> torch.Tensor:
+        """``method``: "kernel" (C), "tridiagonal" (the same method in torch), "dense" (the general formulation
+        in torch), "auto" (the kernel where it could be compiled). The last two are kept for the tests."""
         b, k, nu = u_hat.shape
         flat = u_hat.to(torch.float64).permute(0, 2, 1).reshape(b * nu, k)  # channel-major rows
-        if method == "dense":  # the general formulation; kept as a second implementation for the tests
+        if method == "auto":
+            method = "kernel" if channel_qp_kernel.available() else "tridiagonal"
+        if method == "dense":
             u = _ChannelQP.apply(flat, self.g, self.h(bounds))
         else:
             u_lo = torch.as_tensor(np.repeat(np.tile(bounds.u_lo, b)[:, None], k, axis=1))
             u_hi = torch.as_tensor(np.repeat(np.tile(bounds.u_hi, b)[:, None], k, axis=1))
             y_lo = torch.as_tensor(bounds.lo.reshape(b * nu, k) / self.dt)
             y_hi = torch.as_tensor(bounds.hi.reshape(b * nu, k) / self.dt)
-            u = _CumulativeQP.apply(flat, u_lo, u_hi, y_lo, y_hi)
+            fn = _KernelQP if method == "kernel" else _CumulativeQP
+            u = fn.apply(flat, u_lo, u_hi, y_lo, y_hi)
         return u.reshape(b, nu, k).permute(0, 2, 1)
 
 
 # ----------------------------------------------------------------------------- one state at a time
 class ChannelProjector:
-    """The same projection for one state, with the exact active-set QP of ``planners.qp`` (inference path)."""
+    """The same projection for one state (the inference path): the C kernel, polished to the exact solution,
+    or, where it is not available or a row does not converge, the exact active-set QP of ``planners.qp``
+    (``exact=True`` always takes that one)."""
 
-    def __init__(self, limits: ActuationLimits, dt: float, horizon: int):
+    def __init__(self, limits: ActuationLimits, dt: float, horizon: int, exact: bool = False):
         self.k = horizon
         self.limits, self.dt = limits, dt
         cum = _cumulation(dt, horizon)
         self._qps = [DenseQP(horizon, cum, constant_hessian=np.eye(horizon)) for _ in range(NU)]
+        self._kernel = not exact and channel_qp_kernel.available()
+        ulb, uub = limits.input_bounds()
+        self._u_box = (np.repeat(ulb[:, None], horizon, 1), np.repeat(uub[:, None], horizon, 1))
 
     def __call__(self, u_hat: np.ndarray, x0: np.ndarray, relax: float = 0.0) -> np.ndarray | None:
         """Feasible inputs (K, 4) closest to ``u_hat`` (K, 4) from state ``x0``; None if a QP fails."""
         bounds = channel_bounds(self.limits, self.dt, self.k, x0[None], relax)
+        if self._kernel:
+            if relax:
+                u_lo = np.repeat(bounds.u_lo[:, None], self.k, 1)
+                u_hi = np.repeat(bounds.u_hi[:, None], self.k, 1)
+            else:
+                u_lo, u_hi = self._u_box
+            u, _, _, converged = channel_qp_kernel.solve_channels(
+                u_hat.T, u_lo, u_hi, bounds.lo[0] / self.dt, bounds.hi[0] / self.dt)
+            if converged.all():
+                return u.T.copy()
         out = np.empty((self.k, NU))
         for c in range(NU):
             lb = np.full(self.k, bounds.u_lo[c])

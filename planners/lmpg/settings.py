@@ -7,16 +7,38 @@ from pathlib import Path
 
 import configs
 from planners.config import load_config, require
+from planners.lmpg.encoding import ObservationSpec
+from planners.lmpg.policy import NetworkShape
+
+
+@dataclass(frozen=True)
+class ObservationSettings:
+    """The observation H^i (``planners.lmpg.encoding.ObservationSpec``)."""
+
+    lookahead_points: int      # centre-line points ahead (paper: 3)
+    spacing_m: float           # between them (paper: 0.75 m)
+    world_position: bool       # also the ego's arena position
+
+    def __post_init__(self):
+        require(1 <= self.lookahead_points <= 32, "lookahead_points", "must be in [1, 32]")
+        require(self.spacing_m > 0, "spacing_m", "must be positive")
+
+    def spec(self) -> ObservationSpec:
+        return ObservationSpec(self.lookahead_points, self.spacing_m, self.world_position)
 
 
 @dataclass(frozen=True)
 class NetworkSettings:
     hidden: tuple[int, ...]    # hidden layer widths
     output_gain: float         # u_hat reaches this many times the input limits
+    observation: ObservationSettings
 
     def __post_init__(self):
         require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "positive widths")
         require(self.output_gain > 0, "output_gain", "must be positive")
+
+    def shape(self) -> NetworkShape:
+        return NetworkShape(tuple(self.hidden), self.output_gain, self.observation.spec())
 
 
 @dataclass(frozen=True)
@@ -41,8 +63,15 @@ class TrainingSettings:
     epochs: int
     episodes_per_epoch: int
     episode_s: float              # rollout length, s
+    start_states_per_epoch: int   # random initial states added to each epoch's data beside the rollouts' states
+    loss_scale: float             # a state's J^i counts fully up to this size, beyond it is scaled down to it (0: off)
     batch_size: int
+    passes_per_epoch: int         # shuffled passes over each epoch's data (Alg. 1: one)
     learning_rate: float
+    warmup_steps: int             # the learning rate ramps up linearly over the first steps (Adam's first steps
+                                  # move every weight by ~lr at once: ~6 m/s^3 of jerk at the output)
+    max_grad_norm: float          # each network's gradient is clipped to this norm (a collision's penalty spikes)
+    projection_weight: float      # weight of |(u_hat - u) / limit|^2 in each loss (planners.lmpg.game)
     delay_probability: float      # Bernoulli delay: keep the previous strategy, advanced one step
     noise_fraction: float         # Gaussian input noise, std as a fraction of each input's limit
     relax_fraction: float         # epsilon: limits relaxed by this fraction during collection
@@ -53,10 +82,15 @@ class TrainingSettings:
     start: StartSampling
 
     def __post_init__(self):
-        for name in ("epochs", "episodes_per_epoch", "batch_size", "validation_states"):
+        for name in ("epochs", "episodes_per_epoch", "batch_size", "passes_per_epoch", "validation_states"):
             require(getattr(self, name) >= 1, name, "must be >= 1")
         require(self.episode_s > 0, "episode_s", "must be positive")
+        require(self.start_states_per_epoch >= 0, "start_states_per_epoch", "must be >= 0")
+        require(self.loss_scale >= 0, "loss_scale", "must be >= 0")
         require(self.learning_rate > 0, "learning_rate", "must be positive")
+        require(self.max_grad_norm > 0, "max_grad_norm", "must be positive")
+        require(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        require(self.projection_weight >= 0, "projection_weight", "must be >= 0")
         require(0 <= self.delay_probability <= 1, "delay_probability", "must be in [0, 1]")
         require(self.noise_fraction >= 0, "noise_fraction", "must be >= 0")
         require(self.relax_fraction >= 0, "relax_fraction", "must be >= 0")

@@ -1,0 +1,254 @@
+"""Tournaments (paper Sec. VI): every pair of planners races on every track from the same sampled starts, twice
+per start with roles and positions swapped.
+
+A tournament is a list of :class:`RaceTask` — each one race with its own seed, fully described by its fields —
+run by a backend (here: a local process pool) and streamed to ``DIR/races.jsonl``, one ``result.json``-shaped
+line per race, each line written with one ``write`` of the whole line. Re-running with the same ``DIR`` skips the
+races whose keys are already there, so a killed tournament resumes; a line cut short by a kill is dropped.
+Races are independent and seeded (start draw and noise from the task's seed), so the results do not depend on
+the backend, the number of workers or the order in which races finish (sync and delay modes; async mode
+measures compute times and is as reproducible as the machine's timing).
+"""
+
+from __future__ import annotations
+
+import itertools
+import json
+import os
+from collections import Counter, defaultdict
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from groundstation.stats import WinRate
+
+RACES_FILE = "races.jsonl"
+
+
+@dataclass(frozen=True)
+class RaceTask:
+    """One race of a tournament. ``start`` indexes the sampled start; the two races of a start (``swap``)
+    share its seed, hence the same start positions with roles exchanged (paper Sec. VI-A)."""
+
+    players: tuple[str, str]
+    track: str
+    speed: str
+    mode: str
+    start: int
+    swap: bool
+    seed: int
+    delays_s: tuple[float, float] = (0.0, 0.0)
+    compute_scale: float = 1.0
+    laps: int | None = None
+
+    @property
+    def key(self) -> str:
+        return json.dumps(asdict(self), sort_keys=True, separators=(",", ":"))
+
+    def setup(self):
+        from groundstation.race import RaceSetup
+        from sim_hil.execution import ExecutionMode
+
+        mode = ExecutionMode(self.mode, tuple(self.delays_s), self.compute_scale)
+        return RaceSetup(tuple(self.players), self.track, self.speed, mode, seed=self.seed, swap=self.swap,
+                         laps=self.laps)
+
+
+def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = "high", mode: str = "sync",
+                    starts: int = 20, seed: int = 0, laps: int | None = None,
+                    delays: Iterable[tuple[float, float]] = ((0.0, 0.0),), compute_scale: float = 1.0
+                    ) -> list[RaceTask]:
+    """Round robin over all pairs of ``players`` (in the given order), every track, ``starts`` starts, both role
+    assignments, and each ``delays`` pair (the delay sweep; ignored outside delay mode)."""
+    players = list(players)
+    if len(players) < 2:
+        raise ValueError("a tournament needs at least two players")
+    if len(set(players)) != len(players):
+        raise ValueError(f"players must be distinct, got {players}")
+    if starts < 1:
+        raise ValueError("starts must be >= 1")
+    delay_list = [tuple(float(x) for x in d) for d in delays] if mode == "delay" else [(0.0, 0.0)]
+    tasks = []
+    for a, b in itertools.combinations(players, 2):
+        for track in tracks:
+            for delay in delay_list:
+                for start in range(starts):
+                    for swap in (False, True):
+                        tasks.append(RaceTask((a, b), track, speed, mode, start, swap, seed + start, delay,
+                                              compute_scale, laps))
+    return tasks
+
+
+# ----------------------------------------------------------------------------- one race
+def run_task(task: RaceTask) -> dict:
+    """Run one race; its ``result.json`` dictionary with the task's key and fields (events reduced to counts)."""
+    from groundstation.outputs import result_dict
+    from groundstation.race import run_race
+
+    outcome = run_race(task.setup())
+    out = result_dict(outcome)
+    out["event_counts"] = dict(Counter(e["kind"] for e in out.pop("events")))
+    out["task"] = asdict(task)
+    out["key"] = task.key
+    return out
+
+
+# ----------------------------------------------------------------------------- the results file
+def load_results(folder: Path) -> dict[str, dict]:
+    """Finished races of a tournament folder by key; a last line cut short by a kill is ignored."""
+    path = Path(folder) / RACES_FILE
+    done: dict[str, dict] = {}
+    if not path.exists():
+        return done
+    for line in path.read_text().splitlines():
+        try:
+            row = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(row, dict) and "key" in row:
+            done[row["key"]] = row
+    return done
+
+
+class ResultsFile:
+    """Append-only ``races.jsonl``: each race is one ``write`` of its whole line, flushed to disk."""
+
+    def __init__(self, folder: Path):
+        self.path = Path(folder) / RACES_FILE
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._repair()
+
+    def _repair(self) -> None:
+        """Drop a trailing partial line (a kill mid-write) so that the next line starts cleanly."""
+        if not self.path.exists():
+            return
+        data = self.path.read_bytes()
+        if data and not data.endswith(b"\n"):
+            keep = data[: data.rfind(b"\n") + 1]
+            from groundstation.outputs import atomic_path
+
+            with atomic_path(self.path) as tmp:
+                tmp.write_bytes(keep)
+
+    def append(self, row: dict) -> None:
+        line = (json.dumps(row, separators=(",", ":")) + "\n").encode()
+        fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        try:
+            os.write(fd, line)
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+
+
+# ----------------------------------------------------------------------------- backends
+def _worker_init() -> None:
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    import planners  # noqa: F401 - limits BLAS to one thread on import
+
+
+def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None]) -> None:
+    """Run ``tasks`` in ``workers`` processes (1: in this process), calling ``on_result`` as races finish."""
+    if workers <= 1:
+        for task in tasks:
+            on_result(run_task(task))
+        return
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
+                             initializer=_worker_init) as pool:
+        futures = [pool.submit(run_task, task) for task in tasks]
+        for future in as_completed(futures):
+            on_result(future.result())
+
+
+def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, progress: bool = True
+                   ) -> list[dict]:
+    """Run the races of ``tasks`` not yet in ``folder``; all results of these tasks (old and new)."""
+    folder = Path(folder)
+    results = ResultsFile(folder)
+    done = load_results(folder)
+    todo = [t for t in tasks if t.key not in done]
+    bar = None
+    if progress and todo:
+        from tqdm import tqdm
+
+        bar = tqdm(total=len(todo), desc="races", unit="race", smoothing=0.1,
+                   bar_format="{l_bar}{bar}| {n_fmt}/{total_fmt} [{elapsed}<{remaining}, {rate_fmt}]")
+
+    def on_result(row: dict) -> None:
+        results.append(row)
+        done[row["key"]] = row
+        if bar is not None:
+            bar.update(1)
+            minutes = bar.format_dict["elapsed"] / 60.0
+            bar.set_postfix_str(f"{bar.n / max(minutes, 1e-9):.1f} races/min")
+
+    try:
+        run_local(todo, workers, on_result)
+    finally:
+        if bar is not None:
+            bar.close()
+    return [done[t.key] for t in tasks if t.key in done]
+
+
+# ----------------------------------------------------------------------------- summaries
+def pair_records(rows: Iterable[dict], by: tuple[str, ...] = ()) -> dict[tuple, dict]:
+    """Per (planner A, planner B, *by fields of the task): A's :class:`WinRate`, win reasons per winner,
+    overtakes per race and the planners' solve-time percentiles over all their plans' p50 values."""
+    groups: dict[tuple, list[dict]] = defaultdict(list)
+    for row in rows:
+        task = row["task"]
+        groups[(task["players"][0], task["players"][1], *[task[f] for f in by])].append(row)
+    out = {}
+    for key, group in sorted(groups.items()):
+        wins = sum(1 for r in group if r["winner"] == 0)
+        losses = sum(1 for r in group if r["winner"] == 1)
+        draws = len(group) - wins - losses
+        reasons: dict[str, Counter] = {key[0]: Counter(), key[1]: Counter()}
+        for r in group:
+            if r["winner"] is not None:
+                reasons[key[r["winner"]]][r["reason"]] += 1
+        solve = {}
+        for i, name in enumerate(key[:2]):
+            p50 = [r["players"][i]["solve_time_ms"]["p50"] for r in group]
+            p99 = [r["players"][i]["solve_time_ms"]["p99"] for r in group]
+            solve[name] = {"median_of_race_p50_ms": round(float(np.median(p50)), 3),
+                           "median_of_race_p99_ms": round(float(np.median(p99)), 3),
+                           "failures": int(sum(r["players"][i]["failures"] for r in group))}
+        out[key] = {"record": WinRate(wins, losses, draws), "reasons": {k: dict(v) for k, v in reasons.items()},
+                    "overtakes_per_race": round(float(np.mean([r["overtakes"] for r in group])), 3),
+                    "solve_time": solve}
+    return out
+
+
+def summary_table(rows: list[dict], by: tuple[str, ...] = ()) -> str:
+    records = pair_records(rows, by)
+    wa = max([1] + [len(k[0]) for k in records])
+    wb = max([1] + [len(k[1]) for k in records])
+    wby = [max([len(f)] + [len(str(k[2 + j])) for k in records]) for j, f in enumerate(by)]
+    head = f"{'A':>{wa}} {'B':>{wb}} " + "".join(f"{f:>{w}} " for f, w in zip(by, wby, strict=True))
+    head += f"{'races':>5} {'A wins':>6} {'rate':>5} {'95% CI':>14} {'p (50%)':>8} {'overtakes':>9}  A / B solve p50 ms"
+    lines = [head, "-" * len(head)]
+    for key, rec in records.items():
+        r: WinRate = rec["record"]
+        lo, hi = r.interval
+        sa, sb = rec["solve_time"][key[0]], rec["solve_time"][key[1]]
+        lines.append(f"{key[0]:>{wa}} {key[1]:>{wb}} "
+                     + "".join(f"{v!s:>{w}} " for v, w in zip(key[2:], wby, strict=True))
+                     + f"{r.n:>5} {r.wins:>6} {r.rate:>5.2f} [{lo:4.2f}, {hi:4.2f}] {r.p_value:>9.3g} "
+                     f"{rec['overtakes_per_race']:>9.2f}  {sa['median_of_race_p50_ms']:.2f} / "
+                     f"{sb['median_of_race_p50_ms']:.2f}")
+    return "\n".join(lines)
+
+
+def summary_dict(rows: list[dict], by: tuple[str, ...] = ()) -> list[dict]:
+    out = []
+    for key, rec in pair_records(rows, by).items():
+        out.append({"a": key[0], "b": key[1], **dict(zip(by, key[2:], strict=True)),
+                    **rec["record"].to_dict(), "reasons": rec["reasons"],
+                    "overtakes_per_race": rec["overtakes_per_race"], "solve_time": rec["solve_time"]})
+    return out

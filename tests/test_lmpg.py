@@ -1,0 +1,260 @@
+"""LMPG: the QP layer against finite differences, proxsuite's QP layer and the exact active-set solver; the
+encoding's invariances; the batched cost against the planners' cost; a short training run; the planner."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from planners.dynamics import NX
+from planners.lmpg.batch_cost import BatchRacingCost
+from planners.lmpg.encoding import encode
+from planners.lmpg.qp_layer import CHANNEL_STATES, ChannelProjector, TrajectoryQPLayer, _cumulation, channel_bounds
+from planners.planner_config import load_planner_config
+from planners.rules import load_rules
+from planners.track import load_track, track_from_mapping
+
+K, DT = 20, 0.1
+
+
+@pytest.fixture(scope="module")
+def limits():
+    return load_planner_config().actuation_limits(load_rules("high"))
+
+
+def _scene(rng, b, scale):
+    x0 = np.zeros((b, NX))
+    x0[:, 6:9] = rng.normal(scale=3.0, size=(b, 3))
+    x0[:, 10] = rng.uniform(0.0, 3.5, b)
+    return x0, rng.normal(scale=scale, size=(b, K, 4))
+
+
+@pytest.mark.parametrize(("method", "atol"), [("kernel", 1e-9), ("tridiagonal", 2e-3), ("dense", 2e-3)])
+def test_qp_layer_output_is_feasible_and_matches_the_exact_solver(limits, method, atol):
+    """Against the active-set QP of planners.qp. The C kernel polishes its interior point on the active set and
+    is exact; the torch interior points stop at a duality gap of ~1e-5 (|u - u*| <= sqrt(2 gap))."""
+    rng = np.random.default_rng(0)
+    x0, u_hat = _scene(rng, 32, 40.0)
+    bounds = channel_bounds(limits, DT, K, x0)
+    u = TrajectoryQPLayer(limits, DT, K)(torch.as_tensor(u_hat), bounds, method).numpy()
+    projector = ChannelProjector(limits, DT, K, exact=True)
+    exact = np.stack([projector(u_hat[i], x0[i]) for i in range(32)])
+    np.testing.assert_allclose(u, exact, atol=atol)
+    fast = ChannelProjector(limits, DT, K)  # the planner's path
+    np.testing.assert_allclose(np.stack([fast(u_hat[i], x0[i]) for i in range(32)]), exact, atol=1e-9)
+    cum = _cumulation(DT, K)
+    for c, comp in enumerate(CHANNEL_STATES):
+        states = x0[:, comp:comp + 1] + u[:, :, c] @ cum.T
+        assert np.all(states >= bounds.lo[:, c] + x0[:, comp:comp + 1] - 1e-6)
+        assert np.all(states <= bounds.hi[:, c] + x0[:, comp:comp + 1] + 1e-6)
+        assert np.all(u[:, :, c] >= bounds.u_lo[c] - 1e-6) and np.all(u[:, :, c] <= bounds.u_hi[c] + 1e-6)
+
+
+@pytest.mark.parametrize("method", ["kernel", "tridiagonal", "dense"])
+@pytest.mark.parametrize("scale", [4.0, 40.0])  # limits mostly inactive / many active
+def test_qp_layer_gradients_match_finite_differences(limits, scale, method):
+    rng = np.random.default_rng(1)
+    x0, u_hat = _scene(rng, 8, scale)
+    bounds = channel_bounds(limits, DT, K, x0)
+    layer = TrajectoryQPLayer(limits, DT, K)
+    w = rng.normal(size=(8, K, 4))
+    t = torch.tensor(u_hat, requires_grad=True)
+    (layer(t, bounds, method) * torch.as_tensor(w)).sum().backward()
+    grad = t.grad.numpy()
+    projector = ChannelProjector(limits, DT, K, exact=True)
+
+    def exact_loss(uh):  # the exact active-set projection: an independent forward for the differences
+        return sum(float((projector(uh[i], x0[i]) * w[i]).sum()) for i in range(8))
+
+    h = 1e-6
+    checked = 0
+    for _ in range(40):
+        i, k, c = rng.integers(8), rng.integers(K), rng.integers(4)
+        e = np.zeros_like(u_hat)
+        e[i, k, c] = h
+        fd_small = (exact_loss(u_hat + e) - exact_loss(u_hat - e)) / (2 * h)
+        fd_large = (exact_loss(u_hat + 100 * e) - exact_loss(u_hat - 100 * e)) / (200 * h)
+        if abs(fd_small - fd_large) > 1e-4 * max(1.0, abs(fd_small)):
+            continue  # an active-set change within the step: the loss has a kink here
+        assert grad[i, k, c] == pytest.approx(fd_small, rel=1e-4, abs=1e-5)
+        checked += 1
+    assert checked >= 25
+
+
+def test_qp_layer_agrees_with_proxsuites_qp_layer(limits):
+    """proxsuite's differentiable QP layer (one QP at a time, the reference) on the dense formulation."""
+    from proxsuite.torch.qplayer import QPFunction
+
+    rng = np.random.default_rng(2)
+    x0, u_hat = _scene(rng, 4, 20.0)
+    bounds = channel_bounds(limits, DT, K, x0)
+    ours = torch.tensor(u_hat, requires_grad=True)
+    w = torch.as_tensor(rng.normal(size=(4, K, 4)))
+    (TrajectoryQPLayer(limits, DT, K)(ours, bounds) * w).sum().backward()
+    cum = torch.as_tensor(_cumulation(DT, K))
+    eye = torch.eye(K, dtype=torch.float64)
+    ref_grad = np.zeros_like(u_hat)
+    for c in range(4):
+        p = torch.tensor(-u_hat[:, :, c], requires_grad=True)
+        g = torch.cat([eye, cum]).expand(4, 2 * K, K)
+        lo = torch.as_tensor(np.concatenate([np.full((4, K), bounds.u_lo[c]), bounds.lo[:, c]], axis=1))
+        hi = torch.as_tensor(np.concatenate([np.full((4, K), bounds.u_hi[c]), bounds.hi[:, c]], axis=1))
+        none_a, none_b = torch.empty(4, 0, K, dtype=torch.float64), torch.empty(4, 0, dtype=torch.float64)
+        z, _, _ = QPFunction(eps=1e-12)(eye.expand(4, K, K), p, none_a, none_b, g, lo, hi)
+        layer_u = TrajectoryQPLayer(limits, DT, K)(torch.as_tensor(u_hat), bounds).numpy()[:, :, c]
+        np.testing.assert_allclose(z.detach().numpy(), layer_u, atol=1e-4)
+        (z * w[:, :, c]).sum().backward()
+        ref_grad[:, :, c] = -p.grad.numpy()
+    np.testing.assert_allclose(ours.grad.numpy(), ref_grad, atol=5e-3)
+
+
+def _transformed_track(base, rot, shift):
+    spec = base.spec
+    return track_from_mapping({
+        "name": "moved", "waypoints": [list(rot @ np.array(w) + shift) for w in spec.waypoints],
+        "gates": [{"s": g.s, "width": g.width, "height": g.height} for g in spec.gates],
+        "track_limit": spec.track_limit, "start": {"s": spec.start.s}})
+
+
+def _random_states(rng, track):
+    s = rng.uniform(0, track.length, 2)
+    out = np.zeros((2, NX))
+    for i in range(2):
+        out[i, 0:3] = track.position(s[i]) + rng.normal(scale=0.3, size=3)
+        out[i, 3:6], out[i, 6:9] = rng.normal(size=3), rng.normal(size=3)
+        out[i, 9], out[i, 10] = s[i], 2.0
+    return out
+
+
+def _transform_states(states, rot, shift):
+    out = states.copy()
+    out[:, 0:3] = states[:, 0:3] @ rot.T + shift
+    out[:, 3:6] = states[:, 3:6] @ rot.T
+    out[:, 6:9] = states[:, 6:9] @ rot.T
+    return out
+
+
+def test_encoding_is_invariant_to_moving_and_turning_the_scene():
+    """Translate the whole scene (track and both drones) and turn it about the vertical: every ego-frame part
+    of H is unchanged. Turning it upside down changes it: the direction of gravity is observed."""
+    rng = np.random.default_rng(3)
+    base = load_track("trefoil")
+    yaw, shift = 0.7, np.array([5.0, -3.0, 2.0])
+    rot = np.array([[np.cos(yaw), -np.sin(yaw), 0.0], [np.sin(yaw), np.cos(yaw), 0.0], [0.0, 0.0, 1.0]])
+    moved = _transformed_track(base, rot, shift)
+    assert abs(moved.length - base.length) < 1e-6
+    for _ in range(10):
+        a = _random_states(rng, base)
+        b = _transform_states(a, rot, shift)
+        np.testing.assert_allclose(encode(base, a[0][None], a[1][None], [True]),
+                                   encode(moved, b[0][None], b[1][None], [True]), atol=1e-6)
+    flip = np.diag([1.0, -1.0, -1.0])
+    flipped = _transformed_track(base, flip, np.zeros(3))
+    a = _random_states(rng, base)
+    b = _transform_states(a, flip, np.zeros(3))
+    h_a, h_b = encode(base, a[0][None], a[1][None], [True]), encode(flipped, b[0][None], b[1][None], [True])
+    assert not np.allclose(h_a[0, 21:24], h_b[0, 21:24])  # the acceleration relative to gravity differs
+
+
+def test_batched_cost_equals_the_planners_cost_and_its_gradient_the_finite_difference():
+    track = load_track("lemniscate")
+    cfg = load_planner_config()
+    from planners.cost import RacingCost
+
+    cost = RacingCost(track, cfg.cost, K)
+    model = cfg.point_mass()
+    batch = BatchRacingCost(cost, model)
+    rng = np.random.default_rng(4)
+    b = 6
+    x0 = np.zeros((b, NX))
+    s = rng.uniform(0, track.length, b)
+    x0[:, 0:3] = track.position(s) + rng.normal(scale=0.2, size=(b, 3))
+    x0[:, 3:6] = 2.0 * track.tangent(s)
+    x0[:, 9], x0[:, 10] = s, 2.0
+    us = torch.tensor(rng.normal(scale=5.0, size=(b, K, 4)), requires_grad=True)
+    xs = np.stack([model.rollout(x0[i], us.detach().numpy()[i])[1:] for i in range(b)])
+    p_opp = xs[:, :, 0:3] + rng.normal(scale=0.3, size=(b, K, 3))
+    weights = cost.weight_rows(xs[:, :, 9], np.array([True, False] * 3), np.full(b, 2.75), 0.5)
+    values = batch(x0, us, p_opp, weights)
+    from planners.cost import StageContext
+
+    for i in range(b):
+        ctx = StageContext(np.ascontiguousarray(p_opp[i]), weights[i])
+        assert float(values[i].detach()) == pytest.approx(cost.value(xs[i], us.detach().numpy()[i], ctx), rel=1e-12)
+    values.sum().backward()
+    grad = us.grad.numpy()
+    h = 1e-6
+    for i, k, c in [(0, 0, 0), (1, 7, 3), (2, 19, 1), (3, 4, 2)]:
+        e = np.zeros((b, K, 4))
+        e[i, k, c] = h
+        plus = float(batch(x0, torch.as_tensor(us.detach().numpy() + e), p_opp, weights).sum())
+        minus = float(batch(x0, torch.as_tensor(us.detach().numpy() - e), p_opp, weights).sum())
+        assert grad[i, k, c] == pytest.approx((plus - minus) / (2 * h), rel=1e-5, abs=1e-5)
+
+
+# ----------------------------------------------------------------------------- training and the planner
+def _tiny_trainer(out, seed=0, epochs=2, resume=None):
+    from dataclasses import replace
+
+    from groundstation.train import Trainer, TrainSetup
+    from planners.lmpg.settings import load_lmpg_settings
+
+    base = load_lmpg_settings()
+    tr = replace(base.training, episodes_per_epoch=2, start_states_per_epoch=160, batch_size=32, passes_per_epoch=3,
+                 validation_states=64, eval_every=0, epochs=epochs)
+    settings = replace(base, network=replace(base.network, hidden=(64, 64)), training=tr)
+    return Trainer(TrainSetup(("lemniscate",), seed=seed, out=str(out), quiet=True, resume=resume), settings)
+
+
+def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states(tmp_path):
+    trainer = _tiny_trainer(tmp_path, epochs=8)
+    before = trainer.validate()
+    trainer.run()
+    after = trainer.validate()
+    assert after[0] < 0.7 * before[0] and after[1] < 0.7 * before[1], (before, after)
+    assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "metrics.csv").is_file()
+
+
+def test_training_is_deterministic_and_resumes_where_it_stopped(tmp_path):
+    a = _tiny_trainer(tmp_path / "a", epochs=2)
+    a.run()
+    b = _tiny_trainer(tmp_path / "b", epochs=1)
+    b.run()
+    c = _tiny_trainer(tmp_path / "c", epochs=2, resume=str(tmp_path / "b" / "checkpoint.pt"))
+    assert c.epoch == 1
+    c.run()
+    for net_a, net_c in zip(a.game.nets, c.game.nets, strict=True):
+        for (name, pa), (_, pc) in zip(net_a.state_dict().items(), net_c.state_dict().items(), strict=True):
+            assert torch.equal(pa, pc), name
+
+
+def test_the_planner_plays_the_trained_policy_on_its_fast_path(tmp_path):
+    """The planner (numpy MLP + C projection) against the training graph (torch MLP + QP layer) on one state."""
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlanStatus, PlayerState
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.run()
+    game = trainer.game
+    states, attacker = trainer.validation[0][3]
+    with torch.no_grad():
+        expected = game.strategies(0, states[None], np.array([attacker]))[0].numpy()
+    planner = LMPGPlanner(game.tracks[0], game.rules, game.config, tmp_path / "checkpoint.pt")
+    players = tuple(PlayerState(s[0:3], s[3:6], s[6:9], float(s[9])) for s in states)
+    obs = Observation(0.0, 0, players, attacker)
+    plan = planner.plan(obs)
+    assert plan.status is PlanStatus.OK
+    ego = planner.strategy(0, states[0], states[1], attacker == 0)
+    np.testing.assert_allclose(ego, expected[0], atol=1e-8)
+    np.testing.assert_allclose(plan.inputs, expected[0], atol=1e-8)
+    np.testing.assert_allclose(plan.opponent[1:], game.model.rollout(states[1], expected[1])[1:], atol=1e-8)
+    lo, hi = game.limits.input_bounds()
+    assert np.all(plan.inputs >= lo - 1e-9) and np.all(plan.inputs <= hi + 1e-9)
+
+
+def test_a_missing_model_names_the_shipped_ones_and_the_command():
+    from planners.lmpg.planner import ModelNotFound, model_path
+
+    with pytest.raises(ModelNotFound, match="groundstation train"):
+        model_path("lmpg_no_such_track")
