@@ -150,7 +150,9 @@ class Trainer:
                      learning_rate=setup.learning_rate or tr.learning_rate,
                      eval_every=tr.eval_every if setup.eval_every is None else setup.eval_every)
         self.settings = replace(base, training=tr)
-        self.config = planner_config or load_planner_config()
+        base_config = planner_config or load_planner_config()
+        # the game's J^i plans further below the speed limit than the exact solvers do (settings.py)
+        self.config = replace(base_config, margins=replace(base_config.margins, speed_mps=tr.speed_margin_mps))
         self.rules = load_rules(setup.speed)
         self.tracks = [load_track(name) for name in setup.tracks]
         self.world_cfg = load_world_config()

@@ -76,6 +76,8 @@ class TrainingSettings:
     noise_fraction: float         # Gaussian input noise, std as a fraction of each input's limit
     relax_fraction: float         # epsilon: limits relaxed by this fraction during collection
     validation_states: int        # a fixed set, to report expected costs every epoch
+    speed_margin_mps: float       # J^i's planned speed = role's limit - this (planner.yaml's margin is for exact
+                                  # solvers; a learned policy's error needs more room below R6's hard limit)
     eval_every: int               # epochs between evaluation races against mpc_cvel (0: never)
     eval_races: int
     eval_laps: int
@@ -93,6 +95,7 @@ class TrainingSettings:
         require(self.projection_weight >= 0, "projection_weight", "must be >= 0")
         require(0 <= self.delay_probability <= 1, "delay_probability", "must be in [0, 1]")
         require(self.noise_fraction >= 0, "noise_fraction", "must be >= 0")
+        require(self.speed_margin_mps >= 0, "speed_margin_mps", "must be >= 0")
         require(self.relax_fraction >= 0, "relax_fraction", "must be >= 0")
         require(self.eval_every >= 0 and self.eval_races >= 0 and self.eval_laps >= 1, "eval_every",
                 "eval_every, eval_races >= 0 and eval_laps >= 1")
