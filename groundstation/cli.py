@@ -102,6 +102,9 @@ def build_parser() -> argparse.ArgumentParser:
     tour.add_argument("--laps", type=int, default=None, help="laps per race (default: the rules')")
     tour.add_argument("--seed", type=int, default=0, help="seed of the first start (start k uses seed + k)")
     tour.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
+    tour.add_argument("--backend", choices=["local", "dask"], default="local",
+                      help="local process pool, or Dask distributed (a 127.0.0.1 cluster, or --address)")
+    tour.add_argument("--address", default=None, help="dask: scheduler to join, tcp://HOST:PORT")
     tour.add_argument("--out", required=True, help="tournament folder")
     tour.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
@@ -137,7 +140,10 @@ def _tournament(args) -> int:
         load_rules(args.speed)
     except (ValueError, KeyError, FileNotFoundError) as exc:
         return fail(str(exc))
-    rows = run_tournament(tasks, args.out, args.workers, progress=not args.quiet)
+    if args.address and args.backend != "dask":
+        return fail("--address needs --backend dask")
+    rows = run_tournament(tasks, args.out, args.workers, progress=not args.quiet, backend=args.backend,
+                          address=args.address)
     by = ("track",) + (("delays_s",) if args.mode == "delay" else ())
     print(summary_table(rows, by))
     print()

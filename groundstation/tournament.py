@@ -2,7 +2,8 @@
 per start with roles and positions swapped.
 
 A tournament is a list of :class:`RaceTask` — each one race with its own seed, fully described by its fields —
-run by a backend (here: a local process pool) and streamed to ``DIR/races.jsonl``, one ``result.json``-shaped
+run by a backend (a local process pool, or Dask distributed: a local cluster or one joined by address) and
+streamed to ``DIR/races.jsonl``, one ``result.json``-shaped
 line per race, each line written with one ``write`` of the whole line. Re-running with the same ``DIR`` skips the
 races whose keys are already there, so a killed tournament resumes; a line cut short by a kill is dropped.
 Races are independent and seeded (start draw and noise from the task's seed), so the results do not depend on
@@ -165,9 +166,45 @@ def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], N
             on_result(future.result())
 
 
-def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, progress: bool = True
-                   ) -> list[dict]:
-    """Run the races of ``tasks`` not yet in ``folder``; all results of these tasks (old and new)."""
+def run_dask(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None], address: str | None = None,
+             local_directory: Path | None = None) -> None:
+    """Run ``tasks`` on Dask distributed: a local cluster of ``workers`` single-threaded processes bound to
+    127.0.0.1 (scheduler and workers; no dashboard; spill files under ``local_directory``), or the running
+    scheduler at ``address`` (``tcp://host:port``), whose workers need this package installed.
+
+    Chosen over Ray by measurement on this machine (2 cores, loaded): a local cluster starts in 2.4 s against
+    Ray's 7.3 s, and dispatches a task in 4.3 ms against 44 ms; it binds where it is told and writes only where
+    it is told.
+    """
+    from distributed import Client, LocalCluster, as_completed
+
+    cluster = None
+    if address is None:
+        cluster = LocalCluster(n_workers=max(1, workers), threads_per_worker=1, processes=True, host="127.0.0.1",
+                               dashboard_address=None, local_directory=str(local_directory) if local_directory
+                               else None, silence_logs=40)
+        client = Client(cluster)
+    else:
+        client = Client(address)
+    try:
+        futures = client.map(run_task, tasks, pure=False)
+        for future in as_completed(futures):
+            on_result(future.result())
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+BACKENDS = ("local", "dask")
+
+
+def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, progress: bool = True,
+                   backend: str = "local", address: str | None = None) -> list[dict]:
+    """Run the races of ``tasks`` not yet in ``folder`` on ``backend``; all results of these tasks (old and
+    new)."""
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     folder = Path(folder)
     results = ResultsFile(folder)
     done = load_results(folder)
@@ -188,7 +225,10 @@ def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, 
             bar.set_postfix_str(f"{bar.n / max(minutes, 1e-9):.1f} races/min")
 
     try:
-        run_local(todo, workers, on_result)
+        if backend == "dask":
+            run_dask(todo, workers, on_result, address, folder / ".dask")
+        else:
+            run_local(todo, workers, on_result)
     finally:
         if bar is not None:
             bar.close()

@@ -162,6 +162,7 @@ class Trainer:
         self.rng = np.random.default_rng(setup.seed)
         self.epoch = 0
         self.steps = 0  # gradient steps so far
+        self.wall_s = 0.0  # time in rollouts and updates so far, s (over resumes)
         self.history: list[dict] = []
         self.out = Path(setup.out)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -267,6 +268,7 @@ class Trainer:
             train_cost, steps = self.update(data)
             t2 = time.perf_counter()
             self.epoch += 1
+            self.wall_s += time.perf_counter() - t0
             val = self.validate()
             row = {"epoch": self.epoch, "states": sum(len(d) for d in data), "steps": steps,
                    "train_cost_0": float(train_cost[0]), "train_cost_1": float(train_cost[1]),
@@ -301,6 +303,7 @@ class Trainer:
             "horizon": self.game.model.horizon,
             "epoch": self.epoch,
             "steps": self.steps,
+            "wall_time_s": self.wall_s,
             "rng": self.rng.bit_generator.state,
             "setup": asdict(self.setup),
             "lmpg_settings": to_mapping(self.settings),
@@ -325,6 +328,7 @@ class Trainer:
             opt.load_state_dict(state)
         self.epoch = int(data["epoch"])
         self.steps = int(data.get("steps", 0))
+        self.wall_s = float(data.get("wall_time_s", 0.0))
         self.rng.bit_generator.state = data["rng"]
         self.history = list(data.get("history", []))
 

@@ -1,0 +1,151 @@
+"""Tournaments: the plan of races, resuming a killed run, the Dask backend against the local one, statistics."""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from groundstation.stats import WinRate, binomial_p_value, wilson_interval
+from groundstation.tournament import (
+    RACES_FILE,
+    ResultsFile,
+    load_results,
+    pair_records,
+    plan_tournament,
+    run_tournament,
+)
+
+PLAYERS = ("mpc_cvel", "mpc_sopt")
+TIMING = ("wall_time_s", "real_time_factor", "players")  # measured, not simulated: differ run to run
+
+
+def _tasks():
+    return plan_tournament(PLAYERS, ["lemniscate"], "high", "sync", starts=2, seed=5, laps=1)
+
+
+def _comparable(row: dict) -> dict:
+    return {k: v for k, v in row.items() if k not in TIMING}
+
+
+@pytest.fixture(scope="module")
+def local_run(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("local")
+    rows = run_tournament(_tasks(), folder, workers=1, progress=False)
+    return folder, rows
+
+
+def test_the_plan_races_every_pair_from_every_start_both_ways():
+    tasks = plan_tournament(["a", "b", "c"], ["t1", "t2"], starts=3, seed=10)
+    assert len(tasks) == 3 * 2 * 3 * 2
+    assert len({t.key for t in tasks}) == len(tasks)
+    pair = [t for t in tasks if t.players == ("a", "b") and t.track == "t1" and t.start == 1]
+    assert [t.swap for t in pair] == [False, True] and {t.seed for t in pair} == {11}  # same draw, roles swapped
+    with pytest.raises(ValueError):
+        plan_tournament(["a"], ["t1"])
+
+
+def test_a_killed_tournament_resumes_to_the_same_results(local_run, tmp_path):
+    _, rows = local_run
+    cmd = [sys.executable, "-m", "groundstation.cli", "tournament", "--players", *PLAYERS, "--tracks", "lemniscate",
+           "--starts", "2", "--seed", "5", "--laps", "1", "--workers", "1", "--quiet", "--out", str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        deadline = time.monotonic() + 240
+        path = tmp_path / RACES_FILE
+        while time.monotonic() < deadline and proc.poll() is None:
+            if path.exists() and path.read_text().count("\n") >= 1:
+                break
+            time.sleep(0.05)
+        assert proc.poll() is None, "the tournament finished before it could be killed"
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    first = load_results(tmp_path)
+    assert 1 <= len(first) < 4
+    with open(tmp_path / RACES_FILE, "ab") as fh:  # a line cut short by the kill
+        fh.write(b'{"key": "half a li')
+    resumed = run_tournament(_tasks(), tmp_path, workers=1, progress=False)
+    assert sorted(json.dumps(_comparable(r), sort_keys=True) for r in resumed) == \
+        sorted(json.dumps(_comparable(r), sort_keys=True) for r in rows)
+    lines = (tmp_path / RACES_FILE).read_text().splitlines()
+    assert len(lines) == 4 and all(json.loads(line) for line in lines)  # the partial line is gone
+
+
+def test_the_dask_backend_gives_the_local_results_and_listens_on_loopback_only(local_run, tmp_path):
+    pytest.importorskip("distributed")
+    import psutil
+
+    _, rows = local_run
+    listening: set[str] = set()
+    me = psutil.Process()
+
+    def sample(_row=None):
+        for proc in [me, *me.children(recursive=True)]:
+            try:
+                for conn in proc.net_connections(kind="inet"):
+                    if conn.status == psutil.CONN_LISTEN:
+                        listening.add(conn.laddr.ip)
+            except psutil.Error:
+                pass
+
+    from groundstation import tournament
+
+    original = tournament.ResultsFile.append
+
+    def append_and_sample(self, row):
+        sample()
+        original(self, row)
+
+    tournament.ResultsFile.append = append_and_sample
+    try:
+        distributed_rows = run_tournament(_tasks(), tmp_path, workers=2, progress=False, backend="dask")
+    finally:
+        tournament.ResultsFile.append = original
+    assert sorted(json.dumps(_comparable(r), sort_keys=True) for r in distributed_rows) == \
+        sorted(json.dumps(_comparable(r), sort_keys=True) for r in rows)
+    assert listening and listening <= {"127.0.0.1"}, listening
+    assert (tmp_path / ".dask").is_dir()  # its files stay under the tournament folder
+
+
+def test_wilson_interval_and_binomial_test_against_hand_computed_values():
+    # 7 of 10, z = 1.959964: centre (0.7 + z^2/20) / (1 + z^2/10), half z sqrt(0.021 + z^2/400) / (1 + z^2/10)
+    z = 1.959963984540054
+    centre = (0.7 + z * z / 20) / (1 + z * z / 10)
+    half = z * math.sqrt(0.7 * 0.3 / 10 + z * z / 400) / (1 + z * z / 10)
+    lo, hi = wilson_interval(7, 10)
+    assert lo == pytest.approx(centre - half, abs=1e-12) and hi == pytest.approx(centre + half, abs=1e-12)
+    assert (round(lo, 4), round(hi, 4)) == (0.3968, 0.8922)
+    assert binomial_p_value(9, 10) == pytest.approx(2 * 11 / 1024)   # P(X >= 9) + P(X <= 1)
+    assert binomial_p_value(5, 10) == pytest.approx(1.0)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    r = WinRate(3, 1, 2)
+    assert r.n == 6 and r.rate == pytest.approx(4 / 6) and r.p_value == pytest.approx(binomial_p_value(3, 4))
+
+
+def test_pair_records_count_wins_reasons_and_overtakes():
+    def row(winner, reason, overtakes, track="t"):
+        player = {"solve_time_ms": {"p50": 1.0, "p99": 2.0}, "failures": 0}
+        return {"task": {"players": ["a", "b"], "track": track}, "winner": winner, "reason": reason,
+                "overtakes": overtakes, "players": [player, player]}
+
+    rows = [row(0, "lead_time", 2), row(0, "opponent_collision", 4), row(1, "lead_time", 0), row(None, "draw", 1)]
+    rec = pair_records(rows)[("a", "b")]
+    assert (rec["record"].wins, rec["record"].losses, rec["record"].draws) == (2, 1, 1)
+    assert rec["reasons"] == {"a": {"lead_time": 1, "opponent_collision": 1}, "b": {"lead_time": 1}}
+    assert rec["overtakes_per_race"] == pytest.approx(7 / 4)
+
+
+def test_results_file_appends_whole_lines(tmp_path):
+    results = ResultsFile(tmp_path)
+    results.append({"key": "a", "x": 1})
+    results.append({"key": "b", "x": 2})
+    assert set(load_results(tmp_path)) == {"a", "b"}

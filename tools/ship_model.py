@@ -1,0 +1,85 @@
+"""Ship a trained LMPG checkpoint as a named model with its model card.
+
+Copies the networks and their configuration (not the optimiser state) to ``planners/lmpg/models/NAME.pt`` and
+writes ``NAME.md``: the training command, seed, tracks, wall time, machine, gradient steps, the final
+validation costs, and the evaluation win rates of a tournament folder (``groundstation tournament --out DIR``).
+
+    python -m tools.ship_model runs/train/checkpoint.pt lmpg_lemniscate --eval runs/eval_lemniscate \\
+        --command "groundstation train --tracks lemniscate ..."
+"""
+
+from __future__ import annotations
+
+import argparse
+import io
+import json
+from pathlib import Path
+
+import torch
+
+from groundstation.outputs import atomic_path
+from groundstation.tournament import load_results, summary_dict
+from planners.lmpg.planner import MODEL_DIR
+
+KEEP = ("format", "networks", "network", "horizon", "epoch", "steps", "wall_time_s", "setup", "lmpg_settings",
+        "planner_config", "tracks", "speed", "machine")
+
+
+def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[dict]]]) -> str:
+    history = data.get("history") or []
+    last = history[-1] if history else {}
+    setup = data.get("setup", {})
+    lines = [f"# Model card: `{name}`", "",
+             f"LMPG policy (paper Sec. V): two networks (attacker and defender roles both learned by each), "
+             f"hidden layers {data['network']['hidden']}, observation {data['network'].get('observation')}.", "",
+             "| | |", "|---|---|",
+             f"| trained on | {', '.join(data.get('tracks', []))} ({data.get('speed')} speed) |",
+             f"| command | `{command}` |" if command else "| command | (not given) |",
+             f"| seed | {setup.get('seed')} |",
+             f"| epochs / gradient steps | {data.get('epoch')} / {data.get('steps')} |",
+             f"| wall time in rollouts and updates | {data.get('wall_time_s', float('nan')) / 60:.1f} min |",
+             f"| machine | {data.get('machine')} |",
+             f"| final validation J^0 / J^1 | {last.get('val_cost_0', float('nan')):.1f} / "
+             f"{last.get('val_cost_1', float('nan')):.1f} |", ""]
+    for title, rows in evaluations:
+        lines += [f"## Evaluation: {title}", "", "| A | B | races | A wins | win rate | 95 % CI | p (vs 50 %) |",
+                  "|---|---|---|---|---|---|---|"]
+        for r in rows:
+            lines.append(f"| {r['a']} | {r['b']} | {r['n']} | {r['wins']} | {r['win_rate']:.2f} | "
+                         f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['p_value_vs_50pct']:.3g} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("checkpoint")
+    parser.add_argument("name", help="model name: lmpg_<track> or lmpg_gen")
+    parser.add_argument("--command", default="", help="the training command, for the card")
+    parser.add_argument("--eval", nargs="*", default=[], metavar="DIR", help="tournament folders to summarise")
+    args = parser.parse_args(argv)
+    data = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
+    shipped = {k: data[k] for k in KEEP if k in data}
+    shipped["history"] = data.get("history", [])[-1:]
+    MODEL_DIR.mkdir(parents=True, exist_ok=True)
+    buffer = io.BytesIO()
+    torch.save(shipped, buffer)
+    with atomic_path(MODEL_DIR / f"{args.name}.pt") as tmp:
+        tmp.write_bytes(buffer.getvalue())
+    evaluations = []
+    for folder in args.eval:
+        rows = list(load_results(Path(folder)).values())
+        if rows:
+            task = rows[0]["task"]
+            evaluations.append((f"{folder} ({task['mode']} mode, {task['speed']} speed, tracks "
+                                f"{sorted({r['task']['track'] for r in rows})})", summary_dict(rows)))
+    shipped["history"] = data.get("history", [])[-1:]
+    text = card(args.name, {**shipped, "history": data.get("history", [])}, args.command, evaluations)
+    with atomic_path(MODEL_DIR / f"{args.name}.md") as tmp:
+        tmp.write_text(text)
+    print(json.dumps({"model": str(MODEL_DIR / f"{args.name}.pt"), "card": str(MODEL_DIR / f"{args.name}.md")}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
