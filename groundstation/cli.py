@@ -1,4 +1,4 @@
-"""``groundstation`` command line: ``groundstation race | tournament | train ...``.
+"""``groundstation`` command line: ``groundstation race | tournament | report | train ...``.
 
 Exit codes: 0 success, 2 bad arguments or a bad config/track file (the message names file, field and
 reason), 1 an unexpected failure.
@@ -106,8 +106,27 @@ def build_parser() -> argparse.ArgumentParser:
                       help="local process pool, or Dask distributed (a 127.0.0.1 cluster, or --address)")
     tour.add_argument("--address", default=None, help="dask: scheduler to join, tcp://HOST:PORT")
     tour.add_argument("--out", required=True, help="tournament folder")
+    tour.add_argument("--traces", type=int, default=1, help="starts per pair and track that keep trajectories")
     tour.add_argument("--quiet", action="store_true", help="no progress bar")
+    report = sub.add_parser("report", help="Markdown report and plots of a tournament folder",
+                            description="Write DIR/report.md and the plots (win rates by reason, delay sweep, "
+                                        "solve times, trajectory overlays) of a tournament folder.")
+    report.add_argument("folder", help="a tournament folder (with races.jsonl)")
+    report.add_argument("--claims", default=None, help="YAML list of the paper's claims to set beside ours")
+    report.add_argument("--title", default=None)
     return parser
+
+
+def _report(args) -> int:
+    from groundstation.report import write_report
+
+    try:
+        path = write_report(args.folder, args.claims, args.title)
+    except (FileNotFoundError, KeyError, ValueError) as exc:
+        print(f"groundstation report: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    print(f"wrote {path}")
+    return 0
 
 
 def _tournament(args) -> int:
@@ -143,7 +162,7 @@ def _tournament(args) -> int:
     if args.address and args.backend != "dask":
         return fail("--address needs --backend dask")
     rows = run_tournament(tasks, args.out, args.workers, progress=not args.quiet, backend=args.backend,
-                          address=args.address)
+                          address=args.address, traces_per_track=args.traces)
     by = ("track",) + (("delays_s",) if args.mode == "delay" else ())
     print(summary_table(rows, by))
     print()
@@ -160,6 +179,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "race":
         return _race(args)
+    if args.command == "report":
+        return _report(args)
     if args.command == "tournament":
         return _tournament(args)
     if args.command == "train":

@@ -26,6 +26,10 @@ import numpy as np
 from groundstation.stats import WinRate
 
 RACES_FILE = "races.jsonl"
+TRACES_DIR = "traces"
+#: Solve-time histogram bins, ms (log-spaced 0.01 ms .. 10 s): each race stores its counts, so that the
+#: distribution over a whole tournament is their sum.
+SOLVE_BINS_MS = np.logspace(-2, 4, 61)
 
 
 @dataclass(frozen=True)
@@ -83,17 +87,34 @@ def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = 
 
 
 # ----------------------------------------------------------------------------- one race
-def run_task(task: RaceTask) -> dict:
-    """Run one race; its ``result.json`` dictionary with the task's key and fields (events reduced to counts)."""
+def run_task(task: RaceTask, trace_dir: str | None = None) -> dict:
+    """Run one race; its ``result.json`` dictionary with the task's key and fields (events reduced to counts),
+    each player's solve-time histogram on ``SOLVE_BINS_MS``; with ``trace_dir`` also its sampled trajectories
+    there (``<trace>.npz``, named in the row)."""
+    import hashlib
+
     from groundstation.outputs import result_dict
     from groundstation.race import run_race
 
     outcome = run_race(task.setup())
     out = result_dict(outcome)
     out["event_counts"] = dict(Counter(e["kind"] for e in out.pop("events")))
+    for player, log in zip(out["players"], outcome.players, strict=True):
+        counts, _ = np.histogram(np.asarray(log.solve_times_s) * 1e3, bins=SOLVE_BINS_MS)
+        player["solve_time_histogram"] = counts.tolist()
+    if trace_dir is not None:
+        name = hashlib.sha1(task.key.encode()).hexdigest()[:16]
+        Path(trace_dir).mkdir(parents=True, exist_ok=True)
+        outcome.log.save(Path(trace_dir) / f"{name}.npz")
+        out["trace"] = f"{TRACES_DIR}/{name}.npz"
     out["task"] = asdict(task)
     out["key"] = task.key
     return out
+
+
+def traced(task: RaceTask, per_track: int) -> bool:
+    """Whether a race keeps its trajectories: the first ``per_track`` starts of each pair and track."""
+    return task.start < per_track
 
 
 # ----------------------------------------------------------------------------- the results file
@@ -150,24 +171,26 @@ def _worker_init() -> None:
     import planners  # noqa: F401 - limits BLAS to one thread on import
 
 
-def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None]) -> None:
+def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None],
+              trace_dirs: list[str | None] | None = None) -> None:
     """Run ``tasks`` in ``workers`` processes (1: in this process), calling ``on_result`` as races finish."""
+    trace_dirs = trace_dirs or [None] * len(tasks)
     if workers <= 1:
-        for task in tasks:
-            on_result(run_task(task))
+        for task, trace in zip(tasks, trace_dirs, strict=True):
+            on_result(run_task(task, trace))
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = [pool.submit(run_task, task) for task in tasks]
+        futures = [pool.submit(run_task, task, trace) for task, trace in zip(tasks, trace_dirs, strict=True)]
         for future in as_completed(futures):
             on_result(future.result())
 
 
 def run_dask(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None], address: str | None = None,
-             local_directory: Path | None = None) -> None:
+             local_directory: Path | None = None, trace_dirs: list[str | None] | None = None) -> None:
     """Run ``tasks`` on Dask distributed: a local cluster of ``workers`` single-threaded processes bound to
     127.0.0.1 (scheduler and workers; no dashboard; spill files under ``local_directory``), or the running
     scheduler at ``address`` (``tcp://host:port``), whose workers need this package installed.
@@ -187,7 +210,7 @@ def run_dask(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], No
     else:
         client = Client(address)
     try:
-        futures = client.map(run_task, tasks, pure=False)
+        futures = client.map(run_task, tasks, trace_dirs or [None] * len(tasks), pure=False)
         for future in as_completed(futures):
             on_result(future.result())
     finally:
@@ -200,9 +223,10 @@ BACKENDS = ("local", "dask")
 
 
 def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, progress: bool = True,
-                   backend: str = "local", address: str | None = None) -> list[dict]:
+                   backend: str = "local", address: str | None = None, traces_per_track: int = 1) -> list[dict]:
     """Run the races of ``tasks`` not yet in ``folder`` on ``backend``; all results of these tasks (old and
-    new)."""
+    new). The first ``traces_per_track`` starts of each pair and track keep their trajectories (for the
+    overlay plots) under ``folder/traces``."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     folder = Path(folder)
@@ -224,11 +248,12 @@ def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, 
             minutes = bar.format_dict["elapsed"] / 60.0
             bar.set_postfix_str(f"{bar.n / max(minutes, 1e-9):.1f} races/min")
 
+    trace_dirs = [str(folder / TRACES_DIR) if traced(t, traces_per_track) else None for t in todo]
     try:
         if backend == "dask":
-            run_dask(todo, workers, on_result, address, folder / ".dask")
+            run_dask(todo, workers, on_result, address, folder / ".dask", trace_dirs)
         else:
-            run_local(todo, workers, on_result)
+            run_local(todo, workers, on_result, trace_dirs)
     finally:
         if bar is not None:
             bar.close()
