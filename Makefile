@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 # torch is pinned to the CPU wheel (2.13.0); a bare `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: race test lint bench clean .venv
+.PHONY: race test lint bench models clean .venv
 
 $(VENV)/.bootstrapped: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -28,6 +28,21 @@ lint: $(VENV)/.bootstrapped
 
 bench: $(VENV)/.bootstrapped
 	$(PY) -m tools.bench_planners --out runs/bench_planners.json
+
+# Retrain and ship the LMPG models (planners/lmpg/models/*.pt + model cards): about 40 minutes each on two cores.
+TRAIN_MIN ?= 35
+PAPER_TRACKS := lemniscate lissajous lemniscate3d trefoil
+models: $(VENV)/.bootstrapped
+	for t in $(PAPER_TRACKS); do \
+	  $(VENV)/bin/groundstation train --tracks $$t --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0 --quiet --out runs/train/lmpg_$$t && \
+	  $(VENV)/bin/groundstation tournament --players lmpg@runs/train/lmpg_$$t/checkpoint.pt mpc_cvel --tracks $$t --mode async --starts 20 --quiet --out runs/eval/lmpg_$$t && \
+	  $(PY) -m tools.ship_model runs/train/lmpg_$$t/checkpoint.pt lmpg_$$t --eval runs/eval/lmpg_$$t \
+	    --command "groundstation train --tracks $$t --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0" || exit 1; \
+	done
+	$(VENV)/bin/groundstation train --tracks train_oval train_peanut train_hill train_slalom --config configs/lmpg_gen.yaml --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0 --quiet --out runs/train/lmpg_gen
+	$(VENV)/bin/groundstation tournament --players lmpg_gen@runs/train/lmpg_gen/checkpoint.pt mpc_sopt --tracks $(PAPER_TRACKS) --mode async --starts 5 --quiet --out runs/eval/lmpg_gen
+	$(PY) -m tools.ship_model runs/train/lmpg_gen/checkpoint.pt lmpg_gen --eval runs/eval/lmpg_gen \
+	  --command "groundstation train --tracks train_oval train_peanut train_hill train_slalom --config configs/lmpg_gen.yaml --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0"
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

@@ -2,6 +2,7 @@
 network:
   hidden: [256, 256]
   output_gain: 1.0          # a network output of 1 asks for the input limit; the QP layer makes it feasible
+  basis: 0                  # 0: an output per stage; m > 0: m cubic B-spline coefficients per input
   observation:
     lookahead_points: 8     # centre-line points ahead (paper: 3, which reach 2.25 m of a 6 m horizon)
     spacing_m: 0.75         # paper: 0.75 m
@@ -15,6 +16,7 @@ training:
   batch_size: 32
   passes_per_epoch: 3       # Alg. 1 makes one pass; rollouts cost ~3 ms a state here, an update 0.3 ms a state
   learning_rate: 1.0e-3
+  lr_half_life_steps: 20000 # the learning rate halves every 20k steps after the warmup (0: constant)
   warmup_steps: 100         # linear ramp of the learning rate
   max_grad_norm: 1000.0
   projection_weight: 10.0   # pulls references beyond the limits back (does not move the optimum)
@@ -29,6 +31,7 @@ training:
   start:
     gap_min_m: 0.3
     gap_max_m: 2.5
+    far_fraction: 0.2       # starts with the defender 2.5 m to half a lap ahead (time trials, far apart)
     lateral_m: 0.4
-    speed_min_fraction: 0.3
+    speed_min_fraction: 0.0   # from rest (a race starts there) to the planned speed
     speed_max_fraction: 1.0

@@ -62,7 +62,9 @@ def sample_game_state(track: Track, game: LMPGGame, settings, rng: np.random.Gen
     """Random game state (2, 11) and the attacker's index (Alg. 1 line 6): the defender ahead by a random gap."""
     st = settings.start
     s_att = rng.uniform(0.0, track.length)
-    s_def = s_att + rng.uniform(st.gap_min_m, st.gap_max_m)
+    far = rng.uniform() < st.far_fraction
+    s_def = s_att + rng.uniform(st.gap_max_m, max(st.gap_max_m, 0.5 * track.length)) if far else \
+        s_att + rng.uniform(st.gap_min_m, st.gap_max_m)
     attacker = int(rng.integers(2))
     states = np.zeros((2, NX))
     for i, s in ((attacker, s_att), (1 - attacker, s_def)):
@@ -210,6 +212,8 @@ class Trainer:
                 weighted = losses / torch.clamp(losses.detach().abs() / tr.loss_scale, min=1.0)
             (weighted + tr.projection_weight * residual).mean(0).sum().backward()
             lr = tr.learning_rate * min(1.0, (self.steps + 1) / max(tr.warmup_steps, 1))
+            if tr.lr_half_life_steps:
+                lr *= 0.5 ** (max(0, self.steps - tr.warmup_steps) / tr.lr_half_life_steps)
             for i, opt in enumerate(self.optimizers):
                 torch.nn.utils.clip_grad_norm_(self.game.parameters(i), tr.max_grad_norm)
                 for group in opt.param_groups:

@@ -208,7 +208,7 @@ def _tiny_trainer(out, seed=0, epochs=2, resume=None):
 
 
 def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states(tmp_path):
-    trainer = _tiny_trainer(tmp_path, epochs=8)
+    trainer = _tiny_trainer(tmp_path, epochs=12)
     before = trainer.validate()
     trainer.run()
     after = trainer.validate()

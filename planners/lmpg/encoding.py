@@ -76,7 +76,8 @@ PAPER = ObservationSpec()
 def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.ndarray,
            spec: ObservationSpec = PAPER) -> np.ndarray:
     """Encodings (B, ``spec.size``) for egos ``ego`` (B, 11) (planner-model states: p, v, a, theta, v_theta)
-    against opponents ``opp`` (B, 11), or None (a time trial: the opponent is placed 100 m ahead, at rest)."""
+    against opponents ``opp`` (B, 11), or None (a time trial: the opponent is half a lap away, a situation
+    training samples, see ``StartSampling.far_fraction``)."""
     ego = np.atleast_2d(ego)
     b = ego.shape[0]
     n = spec.lookahead_points
@@ -89,15 +90,14 @@ def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.n
         return np.einsum("bij,bj->bi", rot, vec)
 
     out = np.empty((b, spec.size))
-    if opp is None:
-        opp_p_rel = np.tile([100.0, 0.0, 0.0], (b, 1))
-        opp_v = np.zeros((b, 3))
-    else:
-        opp = np.atleast_2d(opp)
-        opp_p_rel = to_ego(opp[:, 0:3] - p)
-        opp_v = to_ego(opp[:, 3:6])
-    out[:, 0:3] = opp_p_rel * _SCALE_POS
-    out[:, 3:6] = opp_v * _SCALE_VEL
+    if opp is None:  # a time trial: an opponent half a lap away on the centre line, as fast as the ego
+        opp = np.zeros((b, 11))
+        far = ego[:, 9] + 0.5 * track.length
+        opp[:, 0:3] = track.position(far)
+        opp[:, 3:6] = track.tangent(far) * np.linalg.norm(v, axis=1, keepdims=True)
+    opp = np.atleast_2d(opp)
+    out[:, 0:3] = to_ego(opp[:, 0:3] - p) * _SCALE_POS
+    out[:, 3:6] = to_ego(opp[:, 3:6]) * _SCALE_VEL
     points = rows[:, :, 1:4] - p[:, None, :]                           # own centre-line point, then n ahead
     local = np.einsum("bij,bkj->bki", rot, points) * _SCALE_POS
     out[:, 6:6 + 3 * n] = local[:, 1:].reshape(b, 3 * n)

@@ -46,12 +46,15 @@ def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
     obs = net_cfg.get("observation") or {}
     spec = ObservationSpec(int(obs.get("lookahead_points", 3)), float(obs.get("spacing_m", 0.75)),
                            bool(obs.get("world_position", False)))
-    shape = NetworkShape(tuple(net_cfg["hidden"]), float(net_cfg["output_gain"]), spec)
+    shape = NetworkShape(tuple(net_cfg["hidden"]), float(net_cfg["output_gain"]), spec, int(net_cfg.get("basis", 0)))
     if int(data["horizon"]) != horizon:
         raise ValueError(f"{path}: trained for a horizon of {data['horizon']} stages, the planner has {horizon}")
     nets = []
     for state in data["networks"]:
         net = PolicyNet(horizon, shape, np.zeros(NU), torch.Generator().manual_seed(0))
+        state = dict(state)
+        if state["scale"].numel() != NU:  # checkpoints before the output basis stored the scale per stage
+            state["scale"] = state["scale"].reshape(-1, NU)[0]
         net.load_state_dict(state)
         nets.append(net)
     return nets, data

@@ -26,6 +26,22 @@ class NetworkShape:
     hidden: tuple[int, ...]
     output_gain: float     # u_hat can reach output_gain x the input limits
     observation: ObservationSpec = PAPER
+    basis: int = 0         # 0: one output per stage and input; m > 0: m cubic B-spline coefficients per input
+
+
+def output_basis(horizon: int, m: int) -> np.ndarray:
+    """(K, m) clamped uniform cubic B-spline basis over the horizon's stages (rows sum to one); the identity
+    for ``m == 0``. A smooth reference in few coefficients: the network need not learn that neighbouring
+    stages' jerks belong together."""
+    if m <= 0:
+        return np.eye(horizon)
+    from scipy.interpolate import BSpline
+
+    degree = min(3, m - 1)
+    inner = np.linspace(0.0, 1.0, m - degree + 1)
+    knots = np.concatenate([np.zeros(degree), inner, np.ones(degree)])
+    x = np.linspace(0.0, 1.0, horizon)
+    return BSpline.design_matrix(x, knots, degree).toarray()
 
 
 def output_scale(limits: ActuationLimits, gain: float) -> np.ndarray:
@@ -44,10 +60,13 @@ class PolicyNet(nn.Module):
         layers: list[nn.Module] = []
         for a, b in itertools.pairwise(sizes):
             layers += [nn.Linear(a, b, dtype=torch.float64), nn.Tanh()]
-        last = nn.Linear(sizes[-1], horizon * NU, dtype=torch.float64)
+        n_coef = shape.basis if shape.basis > 0 else horizon
+        last = nn.Linear(sizes[-1], n_coef * NU, dtype=torch.float64)
         layers.append(last)
         self.body = nn.Sequential(*layers)
-        self.register_buffer("scale", torch.as_tensor(np.tile(scale, horizon)))
+        self.register_buffer("scale", torch.as_tensor(np.asarray(scale, dtype=float)))
+        # the basis follows from the shape (stored with the checkpoint's config), so it is not saved itself
+        self.register_buffer("basis", torch.as_tensor(output_basis(horizon, shape.basis)), persistent=False)
         with torch.no_grad():  # seeded initialisation (torch's default uses the global generator)
             for module in self.body:
                 if isinstance(module, nn.Linear):
@@ -58,7 +77,8 @@ class PolicyNet(nn.Module):
             last.bias.zero_()
 
     def forward(self, obs: torch.Tensor) -> torch.Tensor:
-        return (self.body(obs) * self.scale).reshape(-1, self.horizon, NU)
+        coef = self.body(obs).reshape(obs.shape[0], -1, NU)          # (B, m, 4)
+        return torch.matmul(self.basis, coef) * self.scale           # (B, K, 4)
 
 
 class NumpyMLP:
@@ -68,6 +88,7 @@ class NumpyMLP:
         self.layers = [(m.weight.detach().numpy().copy(), m.bias.detach().numpy().copy())
                        for m in net.body if isinstance(m, nn.Linear)]
         self.scale = net.scale.numpy().copy()
+        self.basis = net.basis.numpy().copy()
         self.horizon = net.horizon
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -75,4 +96,4 @@ class NumpyMLP:
         for w, b in self.layers[:-1]:
             h = np.tanh(w @ h + b)
         w, b = self.layers[-1]
-        return ((w @ h + b) * self.scale).reshape(self.horizon, NU)
+        return (self.basis @ (w @ h + b).reshape(-1, NU)) * self.scale

@@ -32,13 +32,15 @@ class NetworkSettings:
     hidden: tuple[int, ...]    # hidden layer widths
     output_gain: float         # u_hat reaches this many times the input limits
     observation: ObservationSettings
+    basis: int                 # 0: an output per stage; m: m B-spline coefficients per input (policy.py)
 
     def __post_init__(self):
         require(len(self.hidden) >= 1 and all(h > 0 for h in self.hidden), "hidden", "positive widths")
         require(self.output_gain > 0, "output_gain", "must be positive")
+        require(self.basis == 0 or self.basis >= 2, "basis", "0 or at least 2 coefficients")
 
     def shape(self) -> NetworkShape:
-        return NetworkShape(tuple(self.hidden), self.output_gain, self.observation.spec())
+        return NetworkShape(tuple(self.hidden), self.output_gain, self.observation.spec(), self.basis)
 
 
 @dataclass(frozen=True)
@@ -47,12 +49,15 @@ class StartSampling:
 
     gap_min_m: float           # defender ahead of the attacker by a progress gap in [min, max]
     gap_max_m: float
+    far_fraction: float        # this share of starts has the defender far ahead instead (up to half a lap): the
+                               # situation of a time trial and of a race whose drones are far apart
     lateral_m: float           # each drone's offset from the centre line, uniform in +-this (horizontal and up)
     speed_min_fraction: float  # initial speed, uniform between these fractions of the role's limit
     speed_max_fraction: float
 
     def __post_init__(self):
         require(0 <= self.gap_min_m <= self.gap_max_m, "gap_max_m", "needs 0 <= gap_min_m <= gap_max_m")
+        require(0 <= self.far_fraction <= 1, "far_fraction", "must be in [0, 1]")
         require(self.lateral_m >= 0, "lateral_m", "must be >= 0")
         require(0 <= self.speed_min_fraction <= self.speed_max_fraction <= 1.2, "speed_max_fraction",
                 "needs 0 <= min <= max <= 1.2")
@@ -68,6 +73,7 @@ class TrainingSettings:
     batch_size: int
     passes_per_epoch: int         # shuffled passes over each epoch's data (Alg. 1: one)
     learning_rate: float
+    lr_half_life_steps: int       # after the warmup the learning rate halves every this many steps (0: constant)
     warmup_steps: int             # the learning rate ramps up linearly over the first steps (Adam's first steps
                                   # move every weight by ~lr at once: ~6 m/s^3 of jerk at the output)
     max_grad_norm: float          # each network's gradient is clipped to this norm (a collision's penalty spikes)
@@ -92,6 +98,7 @@ class TrainingSettings:
         require(self.learning_rate > 0, "learning_rate", "must be positive")
         require(self.max_grad_norm > 0, "max_grad_norm", "must be positive")
         require(self.warmup_steps >= 0, "warmup_steps", "must be >= 0")
+        require(self.lr_half_life_steps >= 0, "lr_half_life_steps", "must be >= 0")
         require(self.projection_weight >= 0, "projection_weight", "must be >= 0")
         require(0 <= self.delay_probability <= 1, "delay_probability", "must be in [0, 1]")
         require(self.noise_fraction >= 0, "noise_fraction", "must be >= 0")
