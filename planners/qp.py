@@ -98,8 +98,9 @@ class DenseQP:
 
     # ------------------------------------------------------------------ active set
     def _equality_solve(self, linv, q, working, lo, hi):
+        """Minimiser and multipliers with the working bounds held; also ``Y = L^-1 A_W^T`` (None if empty)."""
         if not working:
-            return -self._backward(linv, q), np.zeros(0)
+            return -self._backward(linv, q), np.zeros(0), None
         rows = np.fromiter((r for r, _ in working), dtype=np.int64, count=len(working))
         sides = np.fromiter((s for _, s in working), dtype=np.int64, count=len(working))
         b = np.where(sides > 0, hi[rows], lo[rows])
@@ -108,17 +109,17 @@ class DenseQP:
         try:
             lam = -np.linalg.solve(s, b + y.T @ q)
         except np.linalg.LinAlgError:
-            return None, None
+            return None, None, None
         if not np.all(np.isfinite(lam)):
-            return None, None
-        return -self._backward(linv, q + y @ lam), lam
+            return None, None, None
+        return -self._backward(linv, q + y @ lam), lam, y
 
     def _active_set(self, linv, q, lo, hi) -> np.ndarray | None:
         working = [(r, s) for r, s in self._working if np.isfinite(hi[r] if s > 0 else lo[r])]
         tol = _FEAS_TOL * np.maximum(1.0, np.maximum(np.abs(np.where(np.isfinite(lo), lo, 0.0)),
                                                     np.abs(np.where(np.isfinite(hi), hi, 0.0))))
         for _ in range(self.max_changes):
-            x, lam = self._equality_solve(linv, q, working, lo, hi)
+            x, lam, y_w = self._equality_solve(linv, q, working, lo, hi)
             if x is None:
                 return None
             # Drop first: a bound pulling the wrong way (its multiplier has the wrong sign).
@@ -141,7 +142,7 @@ class DenseQP:
                 return x
             side = 1 if above[r] > below[r] else -1
             if working:
-                blocking = self._dependent_block(linv, working, lam, r, side)
+                blocking = self._dependent_block(linv, y_w, working, lam, r, side)
                 if blocking is None:
                     return None  # the new bound cannot be met together with the working ones: infeasible
                 if blocking >= 0:
@@ -151,14 +152,16 @@ class DenseQP:
             self.changes += 1
         return None
 
-    def _dependent_block(self, linv, working, lam, r, side) -> int | None:
-        """If row ``r`` depends linearly on the working rows, the index (in ``working``) of the bound to drop
-        before adding it — the first whose multiplier a dual step along the representation of row ``r``
-        drives to zero — or None if there is none (no point satisfies them all). -1 if ``r`` is independent."""
-        rows = np.fromiter((w for w, _ in working), dtype=np.int64, count=len(working))
-        y_w = self._forward(linv, np.ascontiguousarray(self._a[rows].T))
+    def _dependent_block(self, linv, y_w, working, lam, r, side) -> int | None:
+        """If row ``r`` depends linearly on the working rows (``y_w = L^-1 A_W^T``), the index (in ``working``)
+        of the bound to drop before adding it — the first whose multiplier a dual step along the representation
+        of row ``r`` drives to zero — or None if there is none (no point satisfies them all). -1 if ``r`` is
+        independent."""
         y_r = self._forward(linv, self._a[r])
-        coef, *_ = np.linalg.lstsq(y_w, y_r, rcond=None)
+        try:  # normal equations with the working set's Gram matrix (regular: the working rows are independent)
+            coef = np.linalg.solve(y_w.T @ y_w, y_w.T @ y_r)
+        except np.linalg.LinAlgError:
+            coef, *_ = np.linalg.lstsq(y_w, y_r, rcond=None)
         if np.linalg.norm(y_w @ coef - y_r) > 1e-9 * max(1.0, float(np.linalg.norm(y_r))):
             return -1
         sides = np.fromiter((s for _, s in working), dtype=float, count=len(working))
