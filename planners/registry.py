@@ -73,10 +73,26 @@ def make_planner(name: str, ctx: PlannerContext) -> Planner:
 
         if not Path(path).is_file():
             raise KeyError(f"planner {name!r}: no checkpoint at {path}")
-        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, Path(path), name)
+        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, Path(path), name, timed=ctx.timed)
     if name in _REGISTERED:
         return _REGISTERED[name](ctx)
     if name in _BUILTIN:
         module, func = _BUILTIN[name].split(":")
         return getattr(importlib.import_module(module), func)(ctx)
     raise KeyError(f"unknown planner {name!r}; known planners: {', '.join(planner_names())}")
+
+
+def checkpoint_path(name: str, track_name: str):
+    """The model checkpoint (a ``Path``) that planner ``name`` loads on the track named ``track_name``, or None
+    for a planner without one. Mirrors the factories above: ``lmpg`` loads ``lmpg_<track>``, ``lmpg_gen`` the
+    generalist, ``lmpg@PATH`` / ``lmpg_gen@PATH`` the file at PATH."""
+    from pathlib import Path
+
+    base, sep, path = name.partition("@")
+    if sep and base in ("lmpg", "lmpg_gen"):
+        return Path(path)
+    if name in ("lmpg", "lmpg_gen"):
+        from planners.lmpg.planner import model_path
+
+        return model_path("lmpg_gen" if name == "lmpg_gen" else f"lmpg_{track_name}")
+    return None

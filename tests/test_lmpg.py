@@ -240,7 +240,7 @@ def test_the_planner_plays_the_trained_policy_on_its_fast_path(tmp_path):
     states, attacker = trainer.validation[0][3]
     with torch.no_grad():
         expected = game.strategies(0, states[None], np.array([attacker]))[0].numpy()
-    planner = LMPGPlanner(game.tracks[0], game.rules, game.config, tmp_path / "checkpoint.pt")
+    planner = LMPGPlanner(game.tracks[0], game.rules, game.config, tmp_path / "checkpoint.pt", guard=False)
     players = tuple(PlayerState(s[0:3], s[3:6], s[6:9], float(s[9])) for s in states)
     obs = Observation(0.0, 0, players, attacker)
     plan = planner.plan(obs)
@@ -251,6 +251,46 @@ def test_the_planner_plays_the_trained_policy_on_its_fast_path(tmp_path):
     np.testing.assert_allclose(plan.opponent[1:], game.model.rollout(states[1], expected[1])[1:], atol=1e-8)
     lo, hi = game.limits.input_bounds()
     assert np.all(plan.inputs >= lo - 1e-9) and np.all(plan.inputs <= hi + 1e-9)
+
+
+def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_path):
+    """An untrained policy plans too fast from a fast start; the guard's SQP repairs the plan: a lower cost J
+    than the policy's plan (the SQP's problem: the same cost against the policy's own prediction) and no stage of
+    the next second over the limit (later stages are replanned before they are flown)."""
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlayerState
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.epoch = 0
+    trainer._save(tmp_path / "checkpoint.pt")
+    game = trainer.game
+    track = game.tracks[0]
+    rng = np.random.default_rng(7)
+    bare = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", guard=False, timed=False)
+    guarded = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    tested = 0
+    for _ in range(40):
+        s = rng.uniform(0, track.length, 2)
+        players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si) + rng.normal(scale=0.1, size=3),
+                                    rng.normal(scale=0.5, size=3), float(si)) for si in (s[0], s[0] + 1.5))
+        obs = Observation(0.0, 0, players, 0)
+        limit = game.rules.max_speed(True) - guarded.guard_margin
+        if np.max(np.linalg.norm(bare.plan(obs).states[1:, 3:6], axis=1)) <= limit:
+            continue
+        plan = guarded.plan(obs)
+        assert plan.extras["guarded"]
+        assert np.max(np.linalg.norm(plan.states[1:11, 3:6], axis=1)) <= game.rules.max_speed(True)
+        repair = guarded._repair
+        theta = bare.plan(obs).states[1:, 9]
+        ctx = repair.cost.context(theta, plan.opponent[1:, 0:3], attacker=True,
+                                  v_max=game.config.planned_speed(game.rules, True),
+                                  r_col=game.config.planned_collision_radius(game.rules),
+                                  v_theta_opp=plan.opponent[1:, 10])
+        bare_plan = bare.plan(obs)
+        assert repair.cost.value(plan.states[1:], plan.inputs, ctx) < \
+            repair.cost.value(bare_plan.states[1:], bare_plan.inputs, ctx)
+        tested += 1
+    assert tested >= 5 and guarded.guarded == tested
 
 
 def test_a_missing_model_names_the_shipped_ones_and_the_command():

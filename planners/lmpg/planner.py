@@ -5,11 +5,19 @@ reference onto the actuation limits with the exact active-set QP (four 20-variab
 the ego's strategy is its plan, the opponent's is the prediction. A few hundred microseconds, no autograd, one
 thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/models/lmpg_<track>.pt``);
 ``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
+
+**Speed guard** (not in the paper): a learned policy is only approximately optimal, and near R6's hard speed
+limit an approximation error loses the race on the spot. When the policy's plan exceeds the role's limit minus
+``guard_margin_mps`` at any stage, the plan is repaired by the MPC's SQP (the same problem ``mpc_sopt`` solves:
+this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
+strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records; it
+can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy.
 """
 
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +27,7 @@ from planners.dynamics import NU
 from planners.lmpg.encoding import ObservationSpec, encode
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
+from planners.mpc import SinglePlayerProblem
 from planners.plan import Observation, Plan, PlanStatus, initial_state
 from planners.planner_config import PlannerConfig
 from planners.rules import Rules
@@ -62,7 +71,7 @@ def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
 
 class LMPGPlanner:
     def __init__(self, track: Track, rules: Rules, config: PlannerConfig, checkpoint: Path, name: str = "lmpg",
-                 relax: float = 0.0):
+                 relax: float = 0.0, guard: bool = True, timed: bool = True):
         self.name = name
         self.track, self.rules, self.config = track, rules, config
         self.model = config.point_mass()
@@ -72,6 +81,12 @@ class LMPGPlanner:
         self._mlps = [NumpyMLP(net) for net in nets]
         self._project = [ChannelProjector(self.limits, self.model.dt, self.model.horizon) for _ in range(2)]
         self.relax = relax
+        self.guard = guard
+        self.guard_margin = config.margins.speed_mps / 2.0  # half the exact solvers' margin below R6
+        # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
+        repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
+        self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if guard else None
+        self.guarded = 0
         self.last: Plan | None = None
 
     def reset(self) -> None:
@@ -102,10 +117,32 @@ class LMPGPlanner:
             return self._fallback(obs, start, f"LMPG raised {type(exc).__name__}: {exc}")
         if us is None:
             return self._fallback(obs, start, "the trajectory QP failed")
-        plan = Plan(obs.t, self.model.dt, self.model.rollout(ego_state, us), us, PlanStatus.OK, prediction, 1,
-                    time.perf_counter() - start)
+        states = self.model.rollout(ego_state, us)
+        guarded = False
+        if self.guard:
+            limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
+            if np.max(np.linalg.norm(states[1:, 3:6], axis=1)) > limit:
+                repaired = self._guard(obs, ego_state, us, prediction)
+                if repaired is not None:
+                    us, states, guarded = repaired.us, repaired.xs, True
+                    self.guarded += 1
+        plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
+                    extras={"guarded": guarded})
         self.last = plan
         return plan
+
+    def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
+        """The SQP's answer to this step's problem from the policy's strategy, or None if it fails."""
+        k = self.model.horizon
+        if prediction is None:
+            p_opp, v_theta_opp = np.tile([0.0, 0.0, 1.0e3], (k, 1)), 0.0
+        else:
+            p_opp, v_theta_opp = prediction[1:, 0:3], prediction[1:, 10]
+        attacker = obs.ego_is_attacker
+        result = self._repair.solve(obs.t, ego_state, p_opp, attacker=attacker,
+                                    collision=attacker and prediction is not None, v_theta_opp=v_theta_opp,
+                                    us_guess=us)
+        return result if result.status.has_new_plan else None
 
     def _fallback(self, obs: Observation, start: float, message: str) -> Plan:
         elapsed = time.perf_counter() - start
@@ -122,9 +159,10 @@ class LMPGPlanner:
 
 def make_lmpg(ctx) -> LMPGPlanner:
     """Registry factory of ``lmpg``: the model trained for this race's track."""
-    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path(f"lmpg_{ctx.track.name}"), "lmpg")
+    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path(f"lmpg_{ctx.track.name}"), "lmpg",
+                       timed=ctx.timed)
 
 
 def make_lmpg_gen(ctx) -> LMPGPlanner:
     """Registry factory of ``lmpg_gen``: the generalist, for tracks it never saw."""
-    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path("lmpg_gen"), "lmpg_gen")
+    return LMPGPlanner(ctx.track, ctx.rules, ctx.config, model_path("lmpg_gen"), "lmpg_gen", timed=ctx.timed)
