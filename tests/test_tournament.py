@@ -149,3 +149,23 @@ def test_results_file_appends_whole_lines(tmp_path):
     results.append({"key": "a", "x": 1})
     results.append({"key": "b", "x": 2})
     assert set(load_results(tmp_path)) == {"a", "b"}
+
+
+def test_the_report_has_its_tables_and_plots(local_run, tmp_path):
+    import shutil
+
+    from groundstation.report import write_report
+
+    folder, rows = local_run
+    copy = tmp_path / "t"
+    shutil.copytree(folder, copy)
+    claims = tmp_path / "claims.yaml"
+    claims.write_text("- {id: X1, claim: sopt beats cvel, players: [mpc_sopt, mpc_cvel], mode: sync, speed: high, "
+                      "paper_win_rate: 0.5}\n")
+    report = write_report(copy, claims).read_text()
+    wins = sum(1 for r in rows if r["winner"] == 0)
+    assert f"({wins}/4," in report and "| mpc_cvel | mpc_sopt | sync | high | all | 4 |" in report
+    assert "X1: sopt beats cvel" in report
+    for name in ("win_rates.png", "solve_times.png"):
+        assert (copy / name).stat().st_size > 10_000 and f"]({name})" in report
+    assert list(copy.glob("overlay_lemniscate_*.png"))  # start 0 keeps its trajectories

@@ -18,6 +18,7 @@ import os
 import sys
 import tempfile
 import time
+from pathlib import Path
 
 for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
@@ -31,6 +32,19 @@ from planners.registry import PlannerContext  # noqa: E402
 from planners.rules import load_rules  # noqa: E402
 from sim_hil.execution import ExecutionMode  # noqa: E402
 from tools.bench_planners import observations, solve_sequence, summarise  # noqa: E402
+
+
+def register_unguarded(name: str) -> None:
+    """``lmpg_unguarded``: the same checkpoint with the speed guard off (the bare policy's latency)."""
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.registry import register
+
+    def factory(ctx):
+        base, _, path = name.partition("@")
+        checkpoint = Path(path) if path else model_path("lmpg_gen" if base == "lmpg_gen" else f"lmpg_{ctx.track.name}")
+        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, checkpoint, "lmpg_unguarded", guard=False)
+
+    register("lmpg_unguarded", factory)
 
 
 def bench_training(track: str, seconds: float) -> dict:
@@ -80,7 +94,8 @@ def main(argv=None) -> int:
                                      args.seed, laps=args.laps))
         obs_seq = observations(outcome.log, args.stride)
         ctx = PlannerContext(outcome.track, load_rules(args.speed), cfg, timed=True)
-        names = [args.lmpg, *args.planners]
+        register_unguarded(args.lmpg)
+        names = [args.lmpg, "lmpg_unguarded", *args.planners]
         rows = [summarise(name, solve_sequence(name, ctx, obs_seq, 2)) for name in names]
         training = bench_training(args.track, args.train_seconds) if args.train_seconds > 0 else None
     base = next((r for r in rows if r["planner"] == "mpc_cvel"), None)
