@@ -10,9 +10,12 @@ constrained by itself. The QP therefore splits exactly into four independent 20-
 
     min_u 1/2 |u - u_hat|^2   s.t.  G u <= h,   G = [I; -I; L; -L],  L = dt * lower-triangular ones,
 
-which this module solves for a whole batch at once in torch:
+which this module solves for a whole batch at once:
 
-* forward: a batched primal-dual interior-point method (Mehrotra predictor-corrector) to ``1e-10``;
+* forward: a primal-dual interior-point method (Mehrotra predictor-corrector) in the accumulated inputs
+  ``y = cumsum(u)``, whose Newton matrices are tridiagonal, polished on the active set it finds to the exact
+  solution — in C, row by row (``channel_qp_kernel``, ~15 us a row), with the same method in torch
+  (``method="tridiagonal"``) and the general dense formulation (``method="dense"``) kept as references;
 * backward: implicit differentiation of the KKT conditions at the solution (as OptNet, Amos & Kolter 2017),
   exactly on its active set. With Q = I the derivative ``du*/du_hat`` is the orthogonal projection onto the
   directions the active constraints leave free, and for this G it has a closed form (:func:`active_projection`):
@@ -21,7 +24,8 @@ which this module solves for a whole batch at once in torch:
   matrix ``I + G^T diag(lambda/s) G`` only approximates it, by ~ s/lambda, too coarsely for the tests.)
 
 For one state at a time (the planner's inference) :class:`ChannelProjector` solves the same four QPs with the
-exact active-set solver of ``planners.qp``.
+C kernel, or the exact active-set solver of ``planners.qp`` where the kernel is unavailable or does not
+converge; tests hold all of them to the active-set solver and proxsuite's QP layer.
 """
 
 from __future__ import annotations
