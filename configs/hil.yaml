@@ -1,0 +1,39 @@
+# The HIL world (design.md §1, §8): the emulator that stands in for drones, flight controllers and mocap,
+# and what the groundstation does around a race on it. SI units; times in seconds.
+emulator:
+  vehicle: agilicious            # configs/vehicles/<name>.yaml (or a path)
+  physics_dt_s: 0.001            # rigid-body integration step (1 kHz)
+  ground_z_m: 0.0                # the ground plane
+  crash_speed_mps: 1.0           # a touchdown faster than this is a crash
+  truth_rate_hz: 100.0           # sim/<drone>/truth
+  max_catch_up_steps: 50         # physics steps done at most per wake-up when the loop fell behind
+  scheduling_priority: 10        # SCHED_FIFO priority of the emulator process (0: normal scheduling; falls back to it if refused)
+  imu:
+    rate_hz: 500.0               # HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS
+    accel_noise_std_mps2: 0.05   # white noise per sample
+    gyro_noise_std_radps: 0.003
+    accel_bias_walk_mps2_sqrts: 0.002   # bias random walk, per sqrt(s)
+    gyro_bias_walk_radps_sqrts: 0.0002
+    accel_bias_init_std_mps2: 0.05      # initial bias draw
+    gyro_bias_init_std_radps: 0.005
+  flight_controller:
+    command_timeout_s: 0.1       # watchdog: no command for this long while armed -> motors cut
+    heartbeat_rate_hz: 1.0
+    landed_state_rate_hz: 50.0   # EXTENDED_SYS_STATE
+    rate_gain: [20.0, 20.0, 10.0]  # collective-thrust-and-rate mode: body-rate P gain, 1/s
+  mocap:
+    rate_hz: 100.0
+    position_noise_std_m: 0.0005
+    attitude_noise_std_rad: 0.002
+    latency_s: 0.003             # capture -> publication
+    dropout_probability: 0.0     # each frame lost with this probability
+groundstation:
+  takeoff_height_m: 1.0          # above the pad
+  goto_speed_mps: 1.0            # average speed of the transfer to the start position
+  start_tolerance_m: 0.15        # a drone is at its start when this close and slower than start_speed_mps
+  start_speed_mps: 0.15
+  land_timeout_s: 15.0           # after the race: wait this long for every drone to land
+  startup_timeout_s: 60.0        # processes up, estimates fresh
+  stage_timeout_s: 30.0          # takeoff and transfer each
+  process_stop_timeout_s: 5.0    # SIGINT -> wait -> SIGTERM -> wait -> SIGKILL
+  planner_nice: -10              # planner processes' niceness (negative: ahead of other work on the machine)

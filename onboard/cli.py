@@ -1,0 +1,86 @@
+"""``onboard run --drone NAME ...``: the drone computer's process (see :mod:`onboard.node`).
+
+Exit codes: 0 after SIGINT/SIGTERM, 2 for bad arguments or a bad config file (file, field and reason).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="onboard", description="The drone computer: EKF, geometric + INDI "
+                                     "control, safety; MAVLink to the flight controller, Zenoh to the stack.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="fly one drone until SIGINT/SIGTERM")
+    run.add_argument("--drone", required=True, help="drone name (its Zenoh keys race/<drone>/...; its mocap body)")
+    run.add_argument("--config", default=None, help="onboard settings (default configs/onboard.yaml)")
+    run.add_argument("--vehicle", default=None, help="vehicle model file or name (default: the config's)")
+    run.add_argument("--fc-port", type=int, required=True, help="UDP port of the flight controller")
+    run.add_argument("--port", type=int, required=True, help="local UDP port for the flight controller link")
+    run.add_argument("--fc-host", default="127.0.0.1", help="flight controller address")
+    run.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--metrics", default=None, help="write loop and latency metrics (JSON) here on exit")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from onboard import protocol as P
+    from onboard.config import ConfigError
+    from onboard.settings import load_onboard_config, load_vehicle_model
+
+    def fail(message: str) -> int:
+        print(f"onboard run: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        P.check_name(args.drone)
+        cfg = load_onboard_config(args.config)
+        vehicle = load_vehicle_model(args.vehicle or cfg.vehicle)
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        return fail(str(exc))
+    for name in ("fc_port", "port"):
+        if not 1024 <= getattr(args, name) <= 65535:
+            return fail(f"--{name.replace('_', '-')} must be in 1024..65535")
+    if cfg.loop.scheduling_priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.loop.scheduling_priority))
+        except (PermissionError, OSError) as exc:
+            print(f"onboard run: warning: real-time priority refused ({exc})", file=sys.stderr)
+    from onboard.mavlink_link import FlightControllerLink
+    from onboard.node import OnboardNode
+
+    try:
+        link = FlightControllerLink(args.port, args.fc_port, args.fc_host)
+    except OSError as exc:
+        return fail(f"cannot bind UDP port {args.port}: {exc}")
+    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    node = OnboardNode(args.drone, cfg, vehicle, link, session)
+
+    def on_signal(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    print(f"onboard run: {args.drone} up (fc {args.fc_host}:{args.fc_port}, local :{args.port})", file=sys.stderr,
+          flush=True)
+    try:
+        node.run()
+    finally:
+        if args.metrics:
+            with open(args.metrics, "w") as fh:
+                json.dump(node.metrics(), fh, indent=2)
+        node.close()
+        link.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

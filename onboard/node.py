@@ -1,0 +1,253 @@
+"""The onboard process: one event loop that ties the flight controller link, the estimator, the supervisor and
+the controller together, and talks Zenoh to the rest of the stack.
+
+The loop sleeps in ``select`` on the MAVLink socket and a wake-up pipe. Every IMU sample (500 Hz) is
+propagated and triggers a control step; a mocap pose, a command or a reference arriving over Zenoh (their
+callbacks only queue the message and write to the pipe) triggers one at once, so a pose reaches the rotors
+without waiting for the next IMU sample and a kill stops them within one control period. The estimate is
+published at ``state_rate_hz`` with the mode and flags; a liveliness token ``race/<drone>/alive`` says the
+process is up.
+
+Measured (``metrics()``, written as JSON on exit with ``--metrics``): the control period and its jitter, the
+compute time per step, mocap-to-command latency (from the pose's capture stamp and from its arrival), the
+reference latency (publication stamp to arrival) and the kill-to-command time.
+"""
+
+from __future__ import annotations
+
+import os
+import select
+import threading
+import time
+from collections import deque
+
+import numpy as np
+
+from onboard import protocol as P
+from onboard.controller import Controller
+from onboard.estimator import Estimator
+from onboard.mavlink_link import FlightControllerLink
+from onboard.settings import OnboardConfig, VehicleModel
+from onboard.supervisor import Action, EstimateView, Motors, Supervisor
+
+_MAX_SAMPLES = 200_000
+
+
+def _pct(values, scale: float = 1e-6) -> dict:
+    """p50/p90/p99/max of ``values`` (ns by default) in ms."""
+    if len(values) == 0:
+        return {"n": 0}
+    a = np.asarray(values, dtype=float) * scale
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"n": int(a.size), "p50": round(float(p50), 4), "p90": round(float(p90), 4),
+            "p99": round(float(p99), 4), "max": round(float(a.max()), 4)}
+
+
+class OnboardNode:
+    def __init__(self, drone: str, cfg: OnboardConfig, vehicle: VehicleModel, link: FlightControllerLink,
+                 session):
+        self.drone = P.check_name(drone)
+        self.cfg = cfg
+        self.vehicle = vehicle
+        self.link = link
+        self.session = session
+        rate = cfg.loop.nominal_rate_hz
+        self.est = Estimator(cfg.estimator, rate, cfg.loop.max_dt_s)
+        self.ctrl = Controller(cfg.controller, vehicle, rate)
+        self.sup = Supervisor(cfg.safety, cfg.controller.feedforward_lead_s)
+        self.stop = threading.Event()
+        self._inbox: deque = deque()
+        self._wake_r, self._wake_w = os.pipe()
+        os.set_blocking(self._wake_r, False)
+        os.set_blocking(self._wake_w, False)
+        self._decoders = {"pose": P.Decoder(P.MocapPose), "reference": P.Decoder(P.Reference),
+                          "command": P.Decoder(P.Command)}
+        self._subs = [session.declare_subscriber(P.mocap_pose_key(drone), self._callback("pose")),
+                      session.declare_subscriber(P.reference_key(drone), self._callback("reference")),
+                      session.declare_subscriber(P.command_key(drone), self._callback("command"))]
+        self._state_pub = P.fast_publisher(session, P.state_key(drone))
+        self._token = session.liveliness().declare_token(P.alive_key(drone))
+        self._state_seq = 0
+        self._last_control_ns: int | None = None
+        self._last_imu_control_ns: int | None = None
+        # metrics
+        self.periods_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.compute_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.pose_age_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.pose_arrival_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.reference_latency_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.kill_latency_ns: list[int] = []
+        self.pose_wake_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.kill_arrivals_ns: list[int] = []
+        self.controls = 0
+
+    def _callback(self, kind: str):
+        decode = self._decoders[kind]
+
+        def callback(sample) -> None:
+            arrival = time.monotonic_ns()
+            msg = decode(sample.payload.to_bytes())
+            if msg is None:
+                return
+            self._inbox.append((kind, msg, arrival))
+            try:
+                os.write(self._wake_w, b"\0")
+            except BlockingIOError:
+                pass
+        return callback
+
+    # ------------------------------------------------------------------------------------------ loop
+    def run(self) -> None:
+        state_period = int(1e9 / self.cfg.loop.state_rate_hz)
+        next_state = 0
+        next_heartbeat = 0
+        fds = [self.link.fileno(), self._wake_r]
+        while not self.stop.is_set():
+            ready, _, _ = select.select(fds, [], [], 0.05)
+            now = time.monotonic_ns()
+            imu = self.link.receive(now) if self.link.fileno() in ready else []
+            if self._wake_r in ready:
+                try:
+                    while os.read(self._wake_r, 4096):
+                        pass
+                except BlockingIOError:
+                    pass
+            triggered, poses = self._drain(now)
+            for sample in imu:
+                self.est.add_imu(sample.t_ns, sample.acc, sample.gyro)
+                self.ctrl.on_imu(sample.gyro - self.est.gyro_bias, self.link.rotors)
+            self.sup.on_flight_controller(self.link.on_ground, self.link.crashed, now)
+            if imu:
+                if self._last_imu_control_ns is not None:
+                    self.periods_ns.append(now - self._last_imu_control_ns)
+                self._last_imu_control_ns = now
+            if imu or triggered:
+                t0 = time.perf_counter_ns()
+                sent = self._control(now)
+                self.compute_ns.append(time.perf_counter_ns() - t0)
+                if sent is not None:
+                    for pose, arrival in poses:
+                        self.pose_age_ns.append(sent - pose.stamp_ns)
+                        self.pose_arrival_ns.append(sent - arrival)
+            if now >= next_state:
+                next_state = now + state_period
+                self._publish_state(now)
+            if now >= next_heartbeat:
+                next_heartbeat = now + 1_000_000_000
+                self.link.heartbeat()
+
+    def _drain(self, now: int) -> tuple[bool, list]:
+        triggered = False
+        poses = []
+        est_view = None
+        while self._inbox:
+            kind, msg, arrival = self._inbox.popleft()
+            triggered = True
+            if kind == "command":
+                if msg.kind is P.CommandKind.KILL:
+                    self.kill_arrivals_ns.append(arrival)
+                est_view = est_view or self._view(now)
+                actions = self.sup.on_command(msg, now, est_view)
+                self._execute(actions, msg)
+            elif kind == "pose":
+                self.pose_wake_ns.append(now - arrival)
+                if self.est.add_pose(msg):
+                    poses.append((msg, arrival))
+            else:
+                self.reference_latency_ns.append(arrival - msg.stamp_ns)
+                self.sup.on_reference(msg, now)
+        return triggered, poses
+
+    def _execute(self, actions: list[Action], cmd: P.Command | None = None) -> None:
+        for action in actions:
+            if action is Action.KILL:
+                self.link.send_rotors(np.zeros(4), time.monotonic_ns())
+                self.link.disarm(force=True)
+                if cmd is not None:
+                    self.kill_latency_ns.append(time.monotonic_ns() - cmd.stamp_ns)
+            elif action is Action.ARM:
+                self.ctrl.reset()
+                self.link.arm()
+            elif action is Action.DISARM:
+                self.link.send_rotors(np.zeros(4), time.monotonic_ns())
+                self.link.disarm()
+
+    def _view(self, now: int) -> EstimateView:
+        if not self.est.initialized:
+            z = np.zeros(3)
+            return EstimateView(z, z, False, False, False)
+        return EstimateView(self.est.p.copy(), self.est.v.copy(), self.est.fresh(now),
+                            self.est.fresh(now, self.cfg.estimator.arm_freshness_s), self.est.diverged)
+
+    def _control(self, now: int) -> int | None:
+        """One control step; the time the rotor command went out, or None if none was sent."""
+        view = self._view(now)
+        sp, actions = self.sup.step(now, view)
+        self._execute(actions)
+        dt = 0.0 if self._last_control_ns is None else min((now - self._last_control_ns) * 1e-9,
+                                                            self.cfg.loop.max_dt_s)
+        self._last_control_ns = now
+        if sp.motors is Motors.OFF or not self.est.initialized:
+            if sp.motors is Motors.OFF and self.est.diverged and self.sup.on_ground:
+                self.est.reset()   # a diverged filter on the ground starts afresh from the next pose
+            return None
+        if sp.motors is Motors.IDLE:
+            self.link.send_rotors(np.full(4, self.cfg.safety.idle_command), now)
+            return time.monotonic_ns()
+        rotors = self.ctrl.command(self.est.p, self.est.v, self.est.q, sp.p, sp.v, sp.a, sp.j, sp.yaw, dt,
+                                   sp.position_feedback)
+        self.link.send_rotors(rotors / self.vehicle.omega_max_radps, now)
+        self.controls += 1
+        return time.monotonic_ns()
+
+    def _publish_state(self, now: int) -> None:
+        est = self.est
+        flags = self.sup.state_flags
+        if est.fresh(now):
+            flags |= P.StateFlag.ESTIMATE_FRESH
+        if est.diverged:
+            flags |= P.StateFlag.DIVERGED
+        if est.initialized:
+            p, v, q = est.p, est.v, est.q
+            omega = self.ctrl.omega_f
+            a = est.acc_filtered
+            std = min(est.position_std, P.MAX_POSITION_M)
+        else:
+            p = v = a = omega = np.zeros(3)
+            q = np.array([1.0, 0.0, 0.0, 0.0])
+            std = P.MAX_POSITION_M
+        if not (np.isfinite(p).all() and np.isfinite(v).all() and np.isfinite(q).all()):
+            return
+        self._state_seq += 1
+        msg = P.StateEstimate(now, p, v, a, q, omega, std, self.sup.mode, flags, self.sup.last_command_seq,
+                              self.sup.last_command_result, self._state_seq)
+        self._state_pub.put(msg.encode())
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+        os.close(self._wake_r)
+        os.close(self._wake_w)
+
+    def metrics(self) -> dict:
+        periods = np.asarray(self.periods_ns, dtype=float)
+        nominal = 1e9 / self.cfg.loop.nominal_rate_hz
+        return {
+            "drone": self.drone,
+            "control_steps": self.controls,
+            "loop_rate_hz": round(1e9 / float(np.mean(periods)), 2) if periods.size else None,
+            "period_ms": _pct(periods),
+            "period_jitter_ms": _pct(np.abs(periods - nominal)),
+            "compute_ms": _pct(self.compute_ns),
+            "mocap_to_command_ms": _pct(self.pose_age_ns),
+            "mocap_arrival_to_command_ms": _pct(self.pose_arrival_ns),
+            "mocap_arrival_to_loop_ms": _pct(self.pose_wake_ns),
+            "reference_latency_ms": _pct(self.reference_latency_ns),
+            "kill_to_command_ms": _pct(self.kill_latency_ns),
+            "kill_arrivals_ns": self.kill_arrivals_ns,
+            "estimator": dict(self.est.counts),
+            "rejected_messages": {k: dict(d.rejected) for k, d in self._decoders.items()},
+            "references": {"accepted": self.sup.references_accepted, "refused": self.sup.references_refused},
+            "mavlink_imu": self.link.imu_count,
+        }

@@ -1,0 +1,297 @@
+"""The HIL emulator: every drone's rigid body, flight controller and the mocap system, in one process on the
+wall clock (``time.monotonic_ns``, shared by every process of a race on one machine).
+
+One loop, paced by the IMU period: it sleeps in ``select`` on the flight controllers' MAVLink sockets (so
+commands take effect the moment they arrive), integrates the physics in ``physics_dt_s`` steps up to the
+current IMU tick, lets each flight controller send its sensor messages, captures mocap poses every mocap
+period and publishes them ``latency_s`` later over Zenoh, and publishes the ground truth. When the machine
+stalls the loop it catches up (at most ``max_catch_up_steps`` steps at once, then it slips the clock and counts
+the slip).
+
+    sim_hil run --drone d0:0,0,0:14550:14551 --drone d1:1,0,0:14552:14553 --zenoh-listen tcp/127.0.0.1:7447
+"""
+
+from __future__ import annotations
+
+import heapq
+import json
+import select
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from onboard import protocol as P
+from sim_hil.flight_controller import FlightControllerEmulator
+from sim_hil.hil_config import EmulatorConfig, VehicleParams
+from sim_hil.quadrotor import Quadrotor
+
+
+@dataclass(frozen=True)
+class DroneSpec:
+    """One emulated drone: its name, where it stands (m, rad) and its MAVLink ports (FC side, companion side)."""
+
+    name: str
+    position: tuple[float, float, float]
+    yaw: float
+    fc_port: int
+    companion_port: int
+
+    @classmethod
+    def parse(cls, text: str) -> DroneSpec:
+        """``NAME:X,Y,Z[,YAW]:FC_PORT:COMPANION_PORT``."""
+        parts = text.split(":")
+        if len(parts) != 4:
+            raise ValueError(f"--drone {text!r}: expected NAME:X,Y,Z[,YAW]:FC_PORT:COMPANION_PORT")
+        try:
+            xyz = [float(x) for x in parts[1].split(",")]
+            fc, comp = int(parts[2]), int(parts[3])
+        except ValueError:
+            raise ValueError(f"--drone {text!r}: position must be numbers and ports integers") from None
+        if len(xyz) not in (3, 4):
+            raise ValueError(f"--drone {text!r}: position is X,Y,Z or X,Y,Z,YAW")
+        if not (1024 <= fc <= 65535 and 1024 <= comp <= 65535) or fc == comp:
+            raise ValueError(f"--drone {text!r}: ports must be two different numbers in 1024..65535")
+        return cls(P.check_name(parts[0]), (xyz[0], xyz[1], xyz[2]), xyz[3] if len(xyz) == 4 else 0.0, fc, comp)
+
+
+class _Drone:
+    def __init__(self, spec: DroneSpec, cfg: EmulatorConfig, vehicle: VehicleParams, rng: np.random.Generator,
+                 session, on_event):
+        self.spec = spec
+        self.quad = Quadrotor(vehicle, np.array(spec.position), spec.yaw, cfg.ground_z_m, cfg.crash_speed_mps)
+        self.fc = FlightControllerEmulator(spec.name, self.quad, vehicle, cfg.flight_controller, cfg.imu,
+                                           spec.fc_port, spec.companion_port, rng, on_event)
+        self.pose_pub = P.fast_publisher(session, P.mocap_pose_key(spec.name))
+        self.truth_pub = P.fast_publisher(session, P.sim_truth_key(spec.name))
+        self.outage_until_ns = 0
+        self.pose_seq = 0
+        self.truth_seq = 0
+
+
+class Emulator:
+    def __init__(self, cfg: EmulatorConfig, vehicle: VehicleParams, specs: list[DroneSpec], session, seed: int = 0):
+        if not specs:
+            raise ValueError("the emulator needs at least one --drone")
+        if len({s.name for s in specs}) != len(specs):
+            raise ValueError("drone names must be unique")
+        self.cfg = cfg
+        self.session = session
+        self.rng = np.random.default_rng(seed)
+        self._event_pubs = {s.name: P.reliable_publisher(session, P.sim_event_key(s.name)) for s in specs}
+        self._event_seq = 0
+        self.events: list[dict] = []
+        self.drones = [_Drone(s, cfg, vehicle, self.rng, session, self._event) for s in specs]
+        self._fault = P.Decoder(P.SimFault)
+        self._subs = [session.declare_subscriber(P.sim_fault_key(d.spec.name), self._fault_callback(d))
+                      for d in self.drones]
+        self._pending: list[tuple[int, int, _Drone, bytes]] = []   # (publish at ns, tie, drone, payload)
+        self._tie = 0
+        self.stop = threading.Event()
+        self.lateness_ns: list[int] = []
+        self.slips = 0
+        self.ticks = 0
+
+    def _fault_callback(self, drone: _Drone):
+        def callback(sample) -> None:
+            msg = self._fault(sample.payload.to_bytes())
+            if msg is not None and msg.kind is P.FaultKind.MOCAP_OUTAGE:
+                drone.outage_until_ns = time.monotonic_ns() + int(msg.duration_s * 1e9)
+        return callback
+
+    def _event(self, name: str, kind: P.SimEventKind, value: float, detail: str, stamp_ns: int) -> None:
+        self._event_seq += 1
+        self.events.append({"drone": name, "kind": kind.name.lower(), "value": round(float(value), 4),
+                            "stamp_ns": int(stamp_ns)})
+        self._event_pubs[name].put(P.SimEvent(stamp_ns, kind, value, detail, self._event_seq).encode())
+
+    # ------------------------------------------------------------------------------------------- loop
+    def run(self) -> None:
+        cfg = self.cfg
+        period = round(1e9 / cfg.imu.rate_hz)
+        mocap_period = round(1e9 / cfg.mocap.rate_hz)
+        truth_period = round(1e9 / cfg.truth_rate_hz)
+        latency = round(cfg.mocap.latency_s * 1e9)
+        dt, sub = cfg.physics_dt_s, cfg.substeps
+        max_ticks = max(1, cfg.max_catch_up_steps // sub)
+        socks = {d.fc.fileno(): d for d in self.drones}
+        start = time.monotonic_ns()
+        next_tick = start + period
+        next_mocap = next_tick
+        next_truth = next_tick
+        while not self.stop.is_set():
+            now = time.monotonic_ns()
+            deadline = next_tick if not self._pending else min(next_tick, self._pending[0][0])
+            if deadline > now:
+                ready, _, _ = select.select(list(socks), [], [], (deadline - now) * 1e-9)
+                now = time.monotonic_ns()
+                for fd in ready:
+                    socks[fd].fc.receive(now)
+            while self._pending and self._pending[0][0] <= now:
+                _, _, drone, payload = heapq.heappop(self._pending)
+                drone.pose_pub.put(payload)
+            if now < next_tick:
+                continue
+            behind = (now - next_tick) // period + 1
+            if behind > max_ticks:
+                self.slips += 1
+                next_tick += (behind - max_ticks) * period
+                next_mocap = max(next_mocap, next_tick)
+                next_truth = max(next_truth, next_tick)
+            while next_tick <= now:
+                for d in self.drones:
+                    for _ in range(sub):
+                        report = d.quad.step(dt)
+                        if report.touchdown_speed is not None:
+                            self._touchdown(d, report.touchdown_speed, report.crashed, now)
+                for d in self.drones:
+                    d.fc.tick(next_tick, now)
+                if next_tick >= next_mocap:
+                    next_mocap += mocap_period
+                    for d in self.drones:
+                        self._capture(d, next_tick, latency)
+                if next_tick >= next_truth:
+                    next_truth += truth_period
+                    for d in self.drones:
+                        self._publish_truth(d, next_tick)
+                self.lateness_ns.append(now - next_tick)
+                self.ticks += 1
+                next_tick += period
+            if len(self.lateness_ns) > 200_000:
+                del self.lateness_ns[:100_000]
+
+    def _touchdown(self, d: _Drone, speed: float, crashed: bool, now: int) -> None:
+        if crashed:
+            d.fc.report_crash(speed)
+            self._event(d.spec.name, P.SimEventKind.CRASH, speed,
+                        f"touchdown at {speed:.2f} m/s (crash above {self.cfg.crash_speed_mps} m/s)", now)
+        else:
+            self._event(d.spec.name, P.SimEventKind.TOUCHDOWN, speed, f"touchdown at {speed:.2f} m/s", now)
+
+    def _capture(self, d: _Drone, sim_ns: int, latency: int) -> None:
+        m = self.cfg.mocap
+        if sim_ns < d.outage_until_ns or (m.dropout_probability > 0 and self.rng.uniform() < m.dropout_probability):
+            return
+        p = d.quad.p + self.rng.normal(scale=m.position_noise_std_m, size=3)
+        q = d.quad.quaternion
+        if m.attitude_noise_std_rad > 0:
+            e = self.rng.normal(scale=0.5 * m.attitude_noise_std_rad, size=3)
+            dq = np.array([1.0, *e]) / np.sqrt(1.0 + e @ e)
+            w0, x0, y0, z0 = q
+            w1, x1, y1, z1 = dq
+            q = np.array([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                          w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1])
+        d.pose_seq += 1
+        payload = P.MocapPose(sim_ns, p, q, d.pose_seq).encode()
+        if latency == 0:
+            d.pose_pub.put(payload)
+        else:
+            self._tie += 1
+            heapq.heappush(self._pending, (sim_ns + latency, self._tie, d, payload))
+
+    def _publish_truth(self, d: _Drone, sim_ns: int) -> None:
+        q = d.quad
+        flags = ((P.TruthFlag.ARMED if d.fc.armed else 0) | (P.TruthFlag.ON_GROUND if q.on_ground else 0)
+                 | (P.TruthFlag.CRASHED if q.crashed else 0))
+        d.truth_seq += 1
+        d.truth_pub.put(P.SimTruth(sim_ns, q.p, q.v, q.quaternion, q.omega, q.rotors, P.TruthFlag(flags),
+                                   d.truth_seq).encode())
+
+    def close(self) -> None:
+        for d in self.drones:
+            d.fc.close()
+
+    def metrics(self) -> dict:
+        late = np.asarray(self.lateness_ns, dtype=float) * 1e-6
+        pct = (lambda q: round(float(np.percentile(late, q)), 4)) if late.size else (lambda q: None)
+        return {"ticks": self.ticks, "slips": self.slips, "tick_lateness_ms": {"p50": pct(50), "p99": pct(99),
+                "max": round(float(late.max()), 4) if late.size else None},
+                "fault_rejected": dict(self._fault.rejected),
+                "commands": {d.spec.name: d.fc.commands_received for d in self.drones},
+                "events": self.events[-1000:]}
+
+
+# ------------------------------------------------------------------------------------------------ command line
+def set_realtime(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` for this process (and the threads it starts later); a message if refused."""
+    if priority <= 0:
+        return ""
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (PermissionError, OSError, AttributeError) as exc:
+        return f"real-time priority {priority} refused ({exc}); running with normal scheduling"
+    return ""
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    from planners.config import ConfigError
+    from sim_hil.hil_config import load_emulator_config, load_vehicle
+
+    parser = argparse.ArgumentParser(prog="sim_hil", description="HIL emulator: quadrotors, flight controllers "
+                                     "(MAVLink 2 over UDP) and mocap (Zenoh), on the wall clock.")
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the emulator until SIGINT/SIGTERM")
+    run.add_argument("--drone", action="append", required=True, metavar="NAME:X,Y,Z[,YAW]:FC_PORT:COMPANION_PORT",
+                     help="one emulated drone (repeat per drone)")
+    run.add_argument("--config", default=None, help="emulator settings (default configs/hil.yaml, section emulator)")
+    run.add_argument("--vehicle", default=None, help="vehicle file or name (default: the config's)")
+    run.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--seed", type=int, default=0)
+    run.add_argument("--mocap-latency", type=float, default=None, help="override the mocap latency, s")
+    run.add_argument("--metrics", default=None, help="write loop metrics (JSON) here on exit")
+    args = parser.parse_args(argv)
+
+    def fail(message: str) -> int:
+        print(f"sim_hil run: error: {message}", file=sys.stderr)
+        return 2
+
+    try:
+        specs = [DroneSpec.parse(text) for text in args.drone]
+        cfg = load_emulator_config(args.config)
+        if args.mocap_latency is not None:
+            from dataclasses import replace
+
+            if not 0 <= args.mocap_latency < 1:
+                return fail("--mocap-latency must be in [0, 1) s")
+            cfg = replace(cfg, mocap=replace(cfg.mocap, latency_s=args.mocap_latency))
+        vehicle = load_vehicle(args.vehicle or cfg.vehicle)
+    except (ConfigError, FileNotFoundError, ValueError) as exc:
+        return fail(str(exc))
+    warning = set_realtime(cfg.scheduling_priority)
+    if warning:
+        print(f"sim_hil run: warning: {warning}", file=sys.stderr)
+    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    try:
+        emulator = Emulator(cfg, vehicle, specs, session, args.seed)
+    except OSError as exc:
+        session.close()
+        return fail(f"cannot open a MAVLink port: {exc}")
+
+    def on_signal(signum, frame):
+        emulator.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    print(f"sim_hil run: {len(specs)} drone(s): " + ", ".join(f"{s.name} fc:{s.fc_port}" for s in specs),
+          file=sys.stderr, flush=True)
+    try:
+        emulator.run()
+    finally:
+        emulator.close()
+        if args.metrics:
+            with open(args.metrics, "w") as fh:
+                json.dump(emulator.metrics(), fh, indent=2)
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,136 @@
+"""The EKF: its process Jacobian against finite differences (and the matrix-form second implementation),
+tracking the emulator's truth from noisy IMU and mocap, fusing late poses at their capture time as if they had
+come on time, staleness after the pose timeout, and divergence on a pose that jumps."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+
+from onboard.estimator import Estimator, process_jacobian, process_jacobian_reference, propagate
+from onboard.protocol import CommandKind, MocapPose
+from onboard.settings import load_onboard_config
+from tests.closed_loop import ClosedLoop
+
+CFG = load_onboard_config()
+
+
+def test_process_jacobian_matches_finite_differences():
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        x = rng.normal(size=16)
+        x[6:10] /= np.linalg.norm(x[6:10])
+        acc, gyro, dt = rng.normal(size=3) * 5, rng.normal(size=3), 0.002
+        f = process_jacobian(x, acc, gyro, dt)
+        np.testing.assert_allclose(f, process_jacobian_reference(x, acc, gyro, dt), atol=1e-12)
+        fd = np.zeros((16, 16))
+        h = 1e-6
+        for k in range(16):
+            e = np.zeros(16)
+            e[k] = h
+            fd[:, k] = (_raw(x + e, acc, gyro, dt) - _raw(x - e, acc, gyro, dt)) / (2 * h)
+        # R(q) has several forms that agree on unit quaternions only: compare the q columns on the tangent
+        # space of the unit sphere, where the filter moves
+        tangent = np.eye(16)
+        q = x[6:10]
+        tangent[6:10, 6:10] -= np.outer(q, q)
+        np.testing.assert_allclose(f @ tangent, fd @ tangent, atol=2e-6)
+
+
+def _raw(x, acc, gyro, dt):
+    """The process model without the quaternion renormalisation (what the Jacobian linearises)."""
+    out = propagate(x, acc, gyro, dt)
+    from onboard.rotations import quat_exp, quat_mul
+
+    out[6:10] = quat_mul(x[6:10], quat_exp((gyro - x[13:16]) * dt))
+    return out
+
+
+def _flying_loop(seed=1, latency=None, onboard=None):
+    loop = ClosedLoop(np.zeros(3), seed=seed, mocap_latency_s=latency, onboard=onboard)
+    loop.run(0.2)
+    loop.command(CommandKind.ARM)
+    loop.run(0.1)
+    loop.command(CommandKind.TAKEOFF, (0, 0, 1.0))
+    return loop
+
+
+def test_estimate_tracks_the_truth_in_flight():
+    loop = _flying_loop()
+    errs = []
+    for _ in range(60):
+        loop.run(0.05)
+        errs.append((np.linalg.norm(loop.est.p - loop.quad.p), np.linalg.norm(loop.est.v - loop.quad.v)))
+    errs = np.array(errs)
+    assert errs[:, 0].max() < 0.01       # position within 1 cm through takeoff and hover
+    assert errs[:, 1].max() < 0.1
+    assert loop.est.counts["gated"] == 0 and not loop.est.diverged
+
+
+def test_late_poses_are_fused_at_their_capture_time():
+    """The same poses delivered 8 ms late give (nearly) the estimate of on-time delivery; fusing them on
+    arrival as if they were current would lag by 8 ms of motion."""
+    rng = np.random.default_rng(5)
+    dt, n = 0.002, 1500
+    truth_p = np.zeros(3)
+    truth_v = np.array([2.0, 0.0, 0.0])
+    est = {}
+    for name, delay in (("on_time", 0), ("late", 4), ("naive", 4)):
+        e = Estimator(CFG.estimator, 500.0, 0.01)
+        pending = []
+        p, v = truth_p.copy(), truth_v.copy()
+        for k in range(n):
+            t_ns = k * 2_000_000
+            acc_world = np.array([0.0, 3.0 * np.cos(2 * k * dt), 0.0])
+            v = v + acc_world * dt
+            p = p + v * dt
+            if k % 5 == 0:
+                noisy = p + rng.normal(scale=0.0005, size=3)
+                pending.append((k + delay, MocapPose(t_ns, noisy, np.array([1.0, 0, 0, 0]))))
+            if k > 0:
+                e.add_imu(t_ns, acc_world + np.array([0, 0, 9.81]), np.zeros(3))
+            elif not e.initialized:
+                e.add_pose(MocapPose(0, p, np.array([1.0, 0, 0, 0])))
+                e.ekf.x[3:6] = v
+            while pending and pending[0][0] <= k:
+                pose = pending.pop(0)[1]
+                if name == "naive":   # pretend the pose is current: stamp it with the arrival time
+                    pose = MocapPose(t_ns, pose.p, pose.q)
+                e.add_pose(pose)
+        est[name] = (e.p.copy(), p.copy(), e.counts)
+    err = {k: np.linalg.norm(v[0] - v[1]) for k, v in est.items()}
+    assert est["late"][2]["fused_late"] > 200
+    assert err["late"] < 0.004
+    assert err["late"] < 0.5 * err["naive"]
+
+
+def test_stale_after_the_pose_timeout_and_divergence_on_a_jump():
+    e = Estimator(CFG.estimator, 500.0, 0.01)
+    q = np.array([1.0, 0, 0, 0])
+    e.add_pose(MocapPose(0, np.zeros(3), q))
+    t = 0
+    for k in range(1, 200):
+        t = k * 2_000_000
+        e.add_imu(t, np.array([0, 0, 9.81]), np.zeros(3))
+        if k % 5 == 0:
+            e.add_pose(MocapPose(t, np.zeros(3), q))
+    t_pose = e.last_pose_ns
+    assert e.fresh(t_pose) and e.fresh(t_pose + 10_000_000, CFG.estimator.arm_freshness_s)
+    timeout_ns = int(CFG.estimator.pose_timeout_s * 1e9)
+    assert e.fresh(t_pose + timeout_ns - 1_000_000) and not e.fresh(t_pose + timeout_ns + 1_000_000)
+    # a pose 1 m away is gated out, and enough of them in a row mean divergence
+    for _ in range(CFG.estimator.divergence_rejections):
+        t += 10_000_000
+        e.add_imu(t, np.array([0, 0, 9.81]), np.zeros(3))
+        assert not e.add_pose(MocapPose(t, np.array([1.0, 0, 0]), q))
+    assert e.diverged and not e.fresh(t)
+    # an estimate whose covariance grows beyond the bound diverges as well
+    small = replace(CFG.estimator, max_position_std_m=0.05)
+    e2 = Estimator(small, 500.0, 0.01)
+    e2.add_pose(MocapPose(0, np.zeros(3), q))
+    k = 0
+    while not e2.diverged and k < 5000:
+        k += 1
+        e2.add_imu(k * 2_000_000, np.array([0, 0, 9.81]), np.zeros(3))
+    assert e2.diverged and e2.position_std > 0.05 and k < 5000
