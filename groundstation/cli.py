@@ -65,7 +65,15 @@ def build_parser() -> argparse.ArgumentParser:
     race.add_argument("--seed", type=int, default=0, help="seed of the start draw and noise")
     race.add_argument("--swap", action="store_true", help="exchange the players' roles and start positions")
     race.add_argument("--noise", type=float, default=None, help="jerk input noise std, m/s^3 (default: config)")
-    race.add_argument("--world", default="fast", choices=["fast"], help="simulation fidelity")
+    race.add_argument("--world", default="fast", choices=["fast", "hil", "live"],
+                      help="fast: point masses on a simulated clock; hil: emulator + onboard processes on the "
+                           "wall clock over Zenoh/MAVLink; live: drones and mocap already running")
+    race.add_argument("--drones", nargs="+", default=None, metavar="NAME",
+                      help="hil/live: drone names per player (default d0 d1)")
+    race.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                      help="live: Zenoh endpoint of a running drone or router (repeat)")
+    race.add_argument("--hil-config", default=None, help="hil/live settings (default configs/hil.yaml)")
+    race.add_argument("--onboard-config", default=None, help="hil: onboard settings (default configs/onboard.yaml)")
     race.add_argument("--planner-config", default=None, help="planner settings file (default configs/planner.yaml)")
     race.add_argument("--world-config", default=None, help="world settings file (default configs/world.yaml)")
     race.add_argument("--out", default=None, help="output folder (default runs/<track>-<speed>-<mode>-seed<N>)")
@@ -222,6 +230,10 @@ def _race(args) -> int:
         return fail(str(exc))
     default_out = Path("runs") / f"{Path(args.track).stem}-{Path(args.speed).stem}-{args.mode}-seed{args.seed}"
     out = Path(args.out) if args.out else default_out
+    if args.world != "fast":
+        from groundstation.hil_cli import race_hil
+
+        return race_hil(args, setup, out, fail)
     ticker = _Ticker(args.players, enabled=not args.quiet)
     try:
         outcome = run_race(setup, on_tick=ticker)

@@ -1,0 +1,81 @@
+"""``groundstation race --world hil|live``: run the race with :func:`groundstation.hil_race.run_hil_race` and
+write the same outputs as the fast world (``result.json``, ``trajectories.npz``, ``trajectories.png``), with
+the HIL figures under ``result.json``'s ``hil`` key and every process's log under ``OUT/logs``."""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+
+def race_hil(args, setup, out: Path, fail) -> int:
+    from groundstation.hil_race import HilOptions, RaceAborted, run_hil_race
+    from groundstation.outputs import result_dict, summary_table, write_json_atomic
+    from groundstation.plots import plot_trajectories
+    from planners.config import ConfigError
+
+    if args.mode != "sync" or args.delay:
+        print("groundstation race: note: --mode/--delay apply to the fast world; hil and live run on the wall "
+              "clock (asynchronous)", file=sys.stderr)
+    if args.world == "live" and not args.zenoh_connect:
+        return fail("--world live needs --zenoh-connect ENDPOINT of the running drones")
+    drones = tuple(args.drones) if args.drones else ("d0", "d1")
+    if len(drones) < len(args.players):
+        return fail(f"--drones names {len(drones)} drone(s) for {len(args.players)} players")
+
+    def tick(referee, link):
+        if args.quiet:
+            return
+        ref = referee.referee
+        parts = [f"t={ref.t:6.1f} s"]
+        for i, d in enumerate(link.drones):
+            st = link.state[d]
+            mode = st.mode.name if st is not None else "?"
+            parts.append(f"P{i} {d} {mode} lap {ref.laps_completed(i)}/{ref.rules.laps}")
+        sys.stderr.write(" | ".join(parts) + "\n")
+
+    from dataclasses import replace
+
+    from sim_hil.execution import ExecutionMode
+
+    setup = replace(setup, mode=ExecutionMode("async"))
+    options = HilOptions(args.world, out, drones, tuple(args.zenoh_connect), args.hil_config, args.onboard_config,
+                         on_tick=tick)
+    wall0 = time.monotonic()
+    try:
+        outcome = run_hil_race(setup, options)
+    except (ConfigError, FileNotFoundError) as exc:
+        return fail(str(exc))
+    except (RaceAborted, TimeoutError, RuntimeError) as exc:
+        print(f"groundstation race: the {args.world} race failed: {exc}\n(process logs in {out / 'logs'})",
+              file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("groundstation race: interrupted; every drone was told to land and every process was stopped",
+              file=sys.stderr)
+        return 130
+    result = result_dict(outcome)
+    result["mode"] = "wall_clock"
+    result["world"] = args.world
+    result["hil"] = outcome.hil
+    write_json_atomic(out / "result.json", result)
+    outcome.log.save(out / "trajectories.npz")
+    title = f"{outcome.track.name}, {outcome.rules.speed} speed, {args.world} world, seed {setup.seed}"
+    if len(outcome.log.t):
+        plot_trajectories(outcome.track, outcome.log.t, outcome.log.p, outcome.result, list(args.players),
+                          out / "trajectories.png", title)
+    print(summary_table(outcome).replace("async mode", f"{args.world} world, wall clock"))
+    hil = outcome.hil
+    cpu = ", ".join(f"{k} {v}%" for k, v in hil["cpu_percent"].items() if v is not None)
+    print(f"CPU per process during the race (100% = one core): {cpu}")
+    for name, m in sorted(hil["metrics"].items()):
+        if name.startswith("onboard-"):
+            print(f"{name}: loop {m.get('loop_rate_hz')} Hz, period jitter p99 {m['period_jitter_ms'].get('p99')} ms, "
+                  f"mocap-to-command p99 {m['mocap_to_command_ms'].get('p99')} ms, reference latency p50 "
+                  f"{m['reference_latency_ms'].get('p50')} ms")
+    if hil["crashes"]:
+        print(f"CRASHES: {hil['crashes']}")
+    print(f"Stages (s): {hil['timings_s']}; total wall time {time.monotonic() - wall0:.1f} s")
+    print(f"Wrote {out / 'result.json'} and the process logs in {out / 'logs'}")
+    return 0

@@ -1,0 +1,125 @@
+"""The groundstation's view of drones over Zenoh: latest state per drone, liveliness, emulator events and
+truth (HIL), and commands with their acknowledgement (a state message echoing the command's sequence number).
+"""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from onboard import protocol as P
+
+
+class DroneLink:
+    """Zenoh client for a set of drones; thread-safe latest values, waits with timeouts."""
+
+    def __init__(self, session, drones: list[str], record_truth: bool = False):
+        self.session = session
+        self.drones = [P.check_name(d) for d in drones]
+        self._lock = threading.Lock()
+        self._cond = threading.Condition(self._lock)
+        self.state: dict[str, P.StateEstimate | None] = dict.fromkeys(self.drones)
+        self.truth: dict[str, P.SimTruth | None] = dict.fromkeys(self.drones)
+        self.truth_log: dict[str, list[P.SimTruth]] = defaultdict(list)
+        self.events: dict[str, list[P.SimEvent]] = defaultdict(list)
+        self.alive: set[str] = set()
+        self.record_truth = record_truth
+        self._seq = itertools.count(1)
+        self._decoders = {"state": P.Decoder(P.StateEstimate), "truth": P.Decoder(P.SimTruth),
+                          "event": P.Decoder(P.SimEvent)}
+        self._subs = []
+        for d in self.drones:
+            self._subs.append(session.declare_subscriber(P.state_key(d), self._on("state", d)))
+            self._subs.append(session.declare_subscriber(P.sim_truth_key(d), self._on("truth", d)))
+            self._subs.append(session.declare_subscriber(P.sim_event_key(d), self._on("event", d)))
+        self._subs.append(session.liveliness().declare_subscriber(P.ALIVE_PATTERN, self._on_alive, history=True))
+        self._cmd_pubs = {d: P.reliable_publisher(session, P.command_key(d)) for d in self.drones}
+        self._fault_pubs = {d: P.reliable_publisher(session, P.sim_fault_key(d)) for d in self.drones}
+
+    def _on(self, kind: str, drone: str):
+        decode = self._decoders[kind]
+
+        def callback(sample) -> None:
+            msg = decode(sample.payload.to_bytes())
+            if msg is None:
+                return
+            with self._cond:
+                if kind == "state":
+                    self.state[drone] = msg
+                elif kind == "truth":
+                    self.truth[drone] = msg
+                    if self.record_truth:
+                        self.truth_log[drone].append(msg)
+                else:
+                    self.events[drone].append(msg)
+                self._cond.notify_all()
+        return callback
+
+    def _on_alive(self, sample) -> None:
+        import zenoh
+
+        name = P.name_in_key(sample.key_expr)
+        with self._cond:
+            if sample.kind == zenoh.SampleKind.PUT:
+                self.alive.add(name)
+            else:
+                self.alive.discard(name)
+            self._cond.notify_all()
+
+    # ------------------------------------------------------------------------------------------ waits
+    def wait_for(self, predicate, timeout: float, what: str) -> None:
+        """Block until ``predicate()`` (called under the lock) holds; ``TimeoutError`` naming ``what``."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while not predicate():
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    raise TimeoutError(f"timed out after {timeout:.0f} s waiting for {what}")
+                self._cond.wait(min(left, 0.1))
+
+    def wait_alive(self, names: list[str], timeout: float) -> None:
+        self.wait_for(lambda: set(names) <= self.alive, timeout, f"liveliness of {', '.join(names)}")
+
+    def wait_states(self, predicate, timeout: float, what: str, drones: list[str] | None = None) -> None:
+        """Until ``predicate(state)`` holds for the latest state of every drone."""
+        drones = drones or self.drones
+        self.wait_for(lambda: all(self.state[d] is not None and predicate(self.state[d]) for d in drones),
+                      timeout, what)
+
+    # ------------------------------------------------------------------------------------------ commands
+    def send(self, drone: str, kind: P.CommandKind, target=(0.0, 0.0, 0.0), yaw: float = 0.0,
+             duration_s: float = 0.0) -> int:
+        seq = next(self._seq)
+        cmd = P.Command(kind, time.monotonic_ns(), np.asarray(target, dtype=float), yaw, duration_s, seq)
+        self._cmd_pubs[drone].put(cmd.encode())
+        return seq
+
+    def command(self, drone: str, kind: P.CommandKind, timeout: float = 2.0, **kwargs) -> P.CommandResult:
+        """Send a command and wait for the drone's state to acknowledge it; resend once a second."""
+        seq = self.send(drone, kind, **kwargs)
+        deadline = time.monotonic() + timeout
+        while True:
+            try:
+                self.wait_for(lambda seq=seq: self.state[drone] is not None
+                              and self.state[drone].last_command_seq == seq,
+                              min(1.0, max(deadline - time.monotonic(), 0.01)), f"{drone} to acknowledge {kind.name}")
+                return self.state[drone].last_command_result
+            except TimeoutError:
+                if time.monotonic() >= deadline:
+                    raise
+                seq = self.send(drone, kind, **kwargs)
+
+    def inject_fault(self, drone: str, kind: P.FaultKind, duration_s: float) -> None:
+        self._fault_pubs[drone].put(P.SimFault(time.monotonic_ns(), kind, duration_s).encode())
+
+    def crashes(self) -> dict[str, float]:
+        with self._lock:
+            return {d: e.value for d, evs in self.events.items() for e in evs if e.kind is P.SimEventKind.CRASH}
+
+    def close(self) -> None:
+        for sub in self._subs:
+            sub.undeclare()

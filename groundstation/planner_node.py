@@ -1,0 +1,212 @@
+"""A planner as its own process in a HIL or live race: true asynchrony, each publishes when it is done.
+
+It observes both drones' latest state estimates (``race/<drone>/state``) and the referee's roles
+(``race/referee/roles``), plans from the ego's estimate at its stamp (the opponent's extrapolated to that
+instant at constant velocity; progress by projection on the track, seeded with the start progress), and
+publishes the plan as a timed trajectory on ``race/<ego>/reference``, stamped on the drone's own clock: the
+drone samples it at its own time, so a slow solve flies a stale plan, as in the paper's asynchronous mode.
+It plans again as soon as it is done, but not more often than the replanning period. It runs while the
+referee says RUNNING and exits on FINISHED or SIGINT, writing its solve times (``--metrics``).
+
+    python -m groundstation.planner_node --planner mpc_cvel --drones d0 d1 --index 0 --track lemniscate ...
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import signal
+import sys
+import threading
+import time
+from collections import Counter
+
+import numpy as np
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="planner_node", description="One planner of a HIL/live race.")
+    parser.add_argument("--planner", required=True)
+    parser.add_argument("--drones", nargs="+", required=True, help="drone of player 0 (and of player 1)")
+    parser.add_argument("--index", type=int, required=True, help="the player this planner flies")
+    parser.add_argument("--track", default="lemniscate")
+    parser.add_argument("--speed", default="high")
+    parser.add_argument("--laps", type=int, default=None)
+    parser.add_argument("--planner-config", default=None)
+    parser.add_argument("--progress", nargs="+", type=float, required=True, help="start progress per player, m")
+    parser.add_argument("--zenoh-listen", action="append", default=[])
+    parser.add_argument("--zenoh-connect", action="append", default=[])
+    parser.add_argument("--metrics", default=None)
+    parser.add_argument("--nice", type=int, default=0, help="scheduling niceness increment (negative: higher "
+                        "priority; needs the privilege, else ignored with a warning)")
+    return parser
+
+
+class PlannerNode:
+    def __init__(self, args, session):
+        from dataclasses import replace
+
+        from onboard import protocol as P
+        from planners.planner_config import load_planner_config
+        from planners.registry import PlannerContext, make_planner
+        from planners.rules import load_rules
+        from planners.track import load_track
+
+        self.P = P
+        self.drones = [P.check_name(d) for d in args.drones]
+        self.index = args.index
+        self.ego = self.drones[args.index]
+        self.track = load_track(args.track)
+        rules = load_rules(args.speed)
+        if args.laps is not None:
+            rules = replace(rules, laps=args.laps)
+        self.config = load_planner_config(args.planner_config)
+        self.planner = make_planner(args.planner, PlannerContext(self.track, rules, self.config, timed=True))
+        self.period_s = self.config.model.replan_period_s
+        self.progress = list(args.progress)
+        self.session = session
+        self.stop = threading.Event()
+        self._lock = threading.Lock()
+        self.states: dict[str, object] = dict.fromkeys(self.drones)
+        self.roles = None
+        self._dec_state = P.Decoder(P.StateEstimate)
+        self._dec_roles = P.Decoder(P.Roles)
+        self._subs = [session.declare_subscriber(P.state_key(d), self._on_state(d)) for d in self.drones]
+        self._subs.append(session.declare_subscriber(P.ROLES_KEY, self._on_roles))
+        self._pub = P.reliable_publisher(session, P.reference_key(self.ego))
+        self.solve_times: list[float] = []
+        self.cpu_times: list[float] = []
+        self.iterations: list[int] = []
+        self.statuses: Counter = Counter()
+        self.messages: Counter = Counter()
+        self.published = 0
+        self._seq = 0
+        self._warm_up()
+        self._token = session.liveliness().declare_token(P.alive_key(f"{self.ego}-planner"))
+
+    def _on_state(self, drone: str):
+        def callback(sample) -> None:
+            msg = self._dec_state(sample.payload.to_bytes())
+            if msg is not None:
+                with self._lock:
+                    self.states[drone] = msg
+        return callback
+
+    def _on_roles(self, sample) -> None:
+        msg = self._dec_roles(sample.payload.to_bytes())
+        if msg is not None:
+            with self._lock:
+                self.roles = msg
+            if msg.state is self.P.RaceState.FINISHED:
+                self.stop.set()
+
+    def _warm_up(self) -> None:
+        """One solve from a start-like state (loads compiled code, JIT caches) before announcing readiness."""
+        from planners.plan import Observation, PlayerState
+
+        players = tuple(PlayerState(self.track.position(s), np.zeros(3), np.zeros(3), s) for s in self.progress)
+        self.planner.plan(Observation(0.0, self.index, players, 0))
+        self.planner.reset()
+
+    def run(self) -> None:
+        from planners.plan import Observation, PlanStatus, PlayerState
+
+        P = self.P
+        last_obs_ns = 0
+        while not self.stop.is_set():
+            with self._lock:
+                roles = self.roles
+                states = [self.states[d] for d in self.drones]
+            if roles is None or roles.state is not P.RaceState.RUNNING or any(s is None for s in states):
+                time.sleep(0.002)
+                continue
+            ego = states[self.index]
+            if ego.stamp_ns <= last_obs_ns:
+                time.sleep(0.001)
+                continue
+            wall0 = time.monotonic()
+            t_ns = ego.stamp_ns
+            players = []
+            for i, s in enumerate(states):
+                lag = (t_ns - s.stamp_ns) * 1e-9
+                p = s.p + s.v * lag
+                self.progress[i] = self.track.project(p, self.progress[i])
+                players.append(PlayerState(p, s.v.copy(), s.a.copy(), self.progress[i]))
+            attacker = roles.attacker if roles.attacker != P.NO_PLAYER else 0
+            obs = Observation((t_ns - roles.race_t0_ns) * 1e-9, self.index, tuple(players), attacker)
+            cpu0, w0 = time.thread_time(), time.perf_counter()
+            plan = self.planner.plan(obs)
+            self.solve_times.append(time.perf_counter() - w0)
+            self.cpu_times.append(time.thread_time() - cpu0)
+            self.iterations.append(plan.iterations)
+            self.statuses[plan.status.value] += 1
+            if plan.message and not plan.status.has_new_plan:
+                self.messages[plan.message] += 1
+            if plan.status is not PlanStatus.FAILED and not self.stop.is_set():
+                self._publish(plan, roles.race_t0_ns)
+            last_obs_ns = t_ns
+            rest = self.period_s - (time.monotonic() - wall0)
+            if rest > 0:
+                self.stop.wait(rest)
+
+    def _publish(self, plan, race_t0_ns: int) -> None:
+        P = self.P
+        self._seq += 1
+        ref = P.Reference(race_t0_ns + round(plan.t0 * 1e9), plan.dt, plan.states[:, 0:3], plan.states[:, 3:6],
+                          plan.states[:, 6:9], plan.inputs[:, 0:3], 0.0, P.ReferenceFlag(0), time.monotonic_ns(),
+                          self._seq)
+        self._pub.put(ref.encode())
+        self.published += 1
+
+    def metrics(self) -> dict:
+        return {"planner": self.planner.name, "drone": self.ego, "solve_times_s": self.solve_times,
+                "cpu_times_s": self.cpu_times, "iterations": self.iterations, "statuses": dict(self.statuses),
+                "messages": dict(self.messages), "published": self.published}
+
+    def close(self) -> None:
+        self._token.undeclare()
+        for sub in self._subs:
+            sub.undeclare()
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ.setdefault(var, "1")
+    from onboard import protocol as P
+
+    if args.nice:
+        try:
+            os.nice(args.nice)
+        except PermissionError as exc:
+            print(f"planner_node: warning: niceness {args.nice} refused ({exc})", file=sys.stderr)
+    if not 0 <= args.index < len(args.drones) or len(args.progress) != len(args.drones):
+        print("planner_node: error: --index must name one of --drones, one --progress per drone", file=sys.stderr)
+        return 2
+    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    try:
+        node = PlannerNode(args, session)
+    except (KeyError, ValueError, FileNotFoundError) as exc:
+        print(f"planner_node: error: {exc}", file=sys.stderr)
+        session.close()
+        return 2
+
+    def on_signal(signum, frame):
+        node.stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    try:
+        node.run()
+    finally:
+        if args.metrics:
+            with open(args.metrics, "w") as fh:
+                json.dump(node.metrics(), fh)
+        node.close()
+        session.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

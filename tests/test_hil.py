@@ -1,0 +1,280 @@
+"""Emulator-backed HIL tests: real processes (``sim_hil run``, ``onboard run``, planner nodes), real MAVLink 2 over
+UDP and Zenoh over TCP, all on 127.0.0.1 with free ports, on the wall clock. The truth they are judged by is
+the emulator's (``sim/<drone>/truth`` and its events), independent of the onboard's estimate.
+
+Every process a test starts is stopped by its PID and waited for, and each test checks none is left."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.hil_link import DroneLink
+from groundstation.hil_world import DronePlacement, Mesh, start_hil
+from groundstation.processes import ProcessGroup
+from onboard import protocol as P
+from onboard.settings import load_onboard_config
+from tests.closed_loop import TrackTrajectory
+
+pytestmark = pytest.mark.slow
+CFG = load_onboard_config()
+CONTROL_PERIOD_S = 1.0 / CFG.loop.nominal_rate_hz
+
+
+def _pids_mentioning(text: str) -> list[int]:
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmd = (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace")
+            state = (entry / "stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if text in cmd and state != "Z":
+            pids.append(int(entry.name))
+    return pids
+
+
+@contextlib.contextmanager
+def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_latency_s: float | None = None):
+    group = ProcessGroup(tmp_path / "logs", stop_timeout_s=3.0)
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    names = [d for d, _ in drones]
+    link = None
+    try:
+        start_hil(group, mesh, [DronePlacement(d, pad) for d, pad in drones], seed, metrics_dir=tmp_path,
+                  mocap_latency_s=mocap_latency_s)
+        link = DroneLink(session, names, record_truth=True)
+        link.wait_alive(names, 60)
+        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "fresh estimates")
+        yield link, group, session
+    finally:
+        if link is not None:
+            link.close()
+        group.stop_all()
+        session.close()
+        assert all(c.proc.poll() is not None for c in group.children)
+        assert not _pids_mentioning(str(tmp_path)), "a process of this test is still running"
+
+
+def _take_off(link: DroneLink, drone: str, height: float) -> None:
+    assert link.command(drone, P.CommandKind.ARM) is P.CommandResult.ACCEPTED
+    assert link.command(drone, P.CommandKind.TAKEOFF, target=(0.0, 0.0, height)) is P.CommandResult.ACCEPTED
+    link.wait_states(lambda s: s.mode is P.FlightMode.HOVER, 20, "hover after takeoff", [drone])
+
+
+def _truth_since(link: DroneLink, drone: str, k: int) -> tuple[np.ndarray, np.ndarray]:
+    log = link.truth_log[drone][k:]
+    return np.array([m.stamp_ns for m in log]), np.array([m.p for m in log])
+
+
+def _events(link: DroneLink, drone: str, kind: P.SimEventKind) -> list[P.SimEvent]:
+    return [e for e in link.events[drone] if e.kind is kind]
+
+
+def _land_softly(link: DroneLink, drone: str) -> None:
+    link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landed", [drone])
+    touch = _events(link, drone, P.SimEventKind.TOUCHDOWN)
+    assert touch and touch[-1].value < 1.0
+    assert not _events(link, drone, P.SimEventKind.CRASH)
+
+
+def test_hover_holds_within_5_cm(tmp_path):
+    with hil(tmp_path) as (link, _, _):
+        _take_off(link, "d0", 1.0)
+        time.sleep(1.0)
+        k = len(link.truth_log["d0"])
+        time.sleep(3.0)
+        _, p = _truth_since(link, "d0", k)
+        assert len(p) > 200
+        err = np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1)
+        assert err.max() < 0.05
+        assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
+        _land_softly(link, "d0")
+
+
+def test_lemniscate_lap_at_3_mps(tmp_path):
+    traj = TrackTrajectory("lemniscate", 3.0, ramp_s=2.0)
+    p0 = traj.sample(0.0)[0]
+    with hil(tmp_path, (("d0", (float(p0[0]), float(p0[1]), 0.0)),)) as (link, _, session):
+        _take_off(link, "d0", float(p0[2]))
+        pub = P.reliable_publisher(session, P.reference_key("d0"))
+        k = len(link.truth_log["d0"])
+        t0 = time.monotonic_ns()
+        lap_s = traj.track.length / 3.0
+        # stream it like a planner: a 2 s window of the trajectory every 50 ms, on the drone's clock
+        while (time.monotonic_ns() - t0) * 1e-9 < 2.0 + lap_s + 0.2:
+            t_from = max(0.0, (time.monotonic_ns() - t0) * 1e-9)
+            ref = traj.reference(t0, t_from, 2.0)
+            pub.put(P.Reference(ref.t0_ns, ref.dt_s, ref.p, ref.v, ref.a, ref.j, stamp_ns=time.monotonic_ns()).encode())
+            time.sleep(0.05)
+        stamps, p = _truth_since(link, "d0", k)
+        t = (stamps - t0) * 1e-9
+        lap = (t >= 2.0) & (t <= 2.0 + lap_s)
+        assert lap.sum() > 0.8 * lap_s * 100          # truth at ~100 Hz over the whole lap
+        err = np.linalg.norm(p[lap] - traj.sample(t[lap])[0], axis=1)
+        rms = float(np.sqrt(np.mean(err**2)))
+        print(f"lemniscate lap at 3 m/s: RMS {rms:.3f} m, max {err.max():.3f} m")
+        assert rms <= 0.15
+        link.command("d0", P.CommandKind.LAND)
+        _land_softly(link, "d0")
+
+
+def test_reference_loss_hovers_then_lands_slower_than_1_mps(tmp_path):
+    with hil(tmp_path) as (link, _, session):
+        _take_off(link, "d0", 1.0)
+        pub = P.reliable_publisher(session, P.reference_key("d0"))
+        now = time.monotonic_ns()
+        n = 21
+        s = np.linspace(0, 1, n)[:, None]
+        shape = 3 * s**2 - 2 * s**3
+        start, end = np.array([0.0, 0.0, 1.0]), np.array([1.0, -0.5, 1.3])
+        p = start + shape * (end - start)
+        v = (6 * s - 6 * s**2) / 2.0 * (end - start)
+        a = np.gradient(v, 0.1, axis=0)
+        pub.put(P.Reference(now, 0.1, p, v, a, np.diff(a, axis=0) / 0.1, stamp_ns=now).encode())   # then silence
+        link.wait_states(lambda st: st.has(P.StateFlag.REFERENCE_LOST), 5, "the reference to run out", ["d0"])
+        assert link.state["d0"].mode is P.FlightMode.HOVER
+        time.sleep(0.5 * CFG.safety.hover_before_land_s)
+        assert link.state["d0"].mode is P.FlightMode.HOVER
+        assert np.linalg.norm(link.truth["d0"].p - end) < 0.1                # hovering at the reference's end
+        link.wait_states(lambda st: st.mode is P.FlightMode.LAND, CFG.safety.hover_before_land_s + 2, "landing",
+                         ["d0"])
+        _land_softly(link, "d0")
+
+
+def test_mocap_dropout_never_flies_on_a_stale_estimate(tmp_path):
+    with hil(tmp_path) as (link, _, _):
+        _take_off(link, "d0", 1.5)
+        time.sleep(0.5)
+        t_fault = time.monotonic_ns()
+        link.inject_fault("d0", P.FaultKind.MOCAP_OUTAGE, 0.5)
+        link.wait_states(lambda st: st.has(P.StateFlag.ESTIMATE_STALE), 2, "the estimate to go stale", ["d0"])
+        detected = (link.state["d0"].stamp_ns - t_fault) * 1e-9
+        assert detected <= CFG.estimator.pose_timeout_s + 0.1
+        assert link.state["d0"].mode is P.FlightMode.LAND
+        modes = []
+        deadline = time.monotonic() + 15
+        while link.state["d0"].mode is not P.FlightMode.OFF and time.monotonic() < deadline:
+            modes.append(link.state["d0"].mode)
+            time.sleep(0.01)
+        assert set(modes) == {P.FlightMode.LAND}, "it must not go back to hovering or tracking"
+        _land_softly(link, "d0")
+        # on the ground, without poses, it refuses to arm
+        link.inject_fault("d0", P.FaultKind.MOCAP_OUTAGE, 1.0)
+        time.sleep(0.3)
+        assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.REJECTED_NO_ESTIMATE
+        assert not _events(link, "d0", P.SimEventKind.ARMED)[1:], "the flight controller must not be armed again"
+
+
+def test_kill_stops_the_motors_within_one_control_period(tmp_path):
+    with hil(tmp_path) as (link, group, _):
+        _take_off(link, "d0", 1.0)
+        t_sent = time.monotonic_ns()
+        seq = link.send("d0", P.CommandKind.KILL)
+        link.wait_for(lambda: _events(link, "d0", P.SimEventKind.DISARMED), 2, "the flight controller to disarm")
+        link.wait_states(lambda st: st.last_command_seq == seq and st.has(P.StateFlag.KILLED), 2, "kill ack", ["d0"])
+        off = _events(link, "d0", P.SimEventKind.DISARMED)[0]
+        assert off.value == 1.0                                              # a forced disarm
+        link.wait_for(lambda: _events(link, "d0", P.SimEventKind.CRASH), 5, "the fall to end")   # motors off: it falls
+        onboard = next(c for c in group.children if c.name == "onboard-d0")
+        group.stop(onboard)
+        metrics = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())
+        arrival = metrics["kill_arrivals_ns"][0]
+        reaction = (off.stamp_ns - arrival) * 1e-9                        # kill received -> FC motors off
+        print(f"kill: received -> motors off {reaction * 1e3:.3f} ms; sent -> motors off "
+              f"{(off.stamp_ns - t_sent) * 1e-6:.3f} ms")
+        assert 0 <= reaction <= CONTROL_PERIOD_S
+
+
+def test_flight_controller_watchdog_cuts_a_silent_companion(tmp_path):
+    with hil(tmp_path) as (link, group, _):
+        _take_off(link, "d0", 0.5)
+        onboard = next(c for c in group.children if c.name == "onboard-d0")
+        os.kill(onboard.pid, signal.SIGSTOP)              # the companion hangs
+        try:
+            link.wait_for(lambda: _events(link, "d0", P.SimEventKind.WATCHDOG_CUT), 3, "the watchdog")
+        finally:
+            os.kill(onboard.pid, signal.SIGCONT)
+        cut = _events(link, "d0", P.SimEventKind.WATCHDOG_CUT)[0]
+        timeout = 0.1
+        assert timeout < cut.value < timeout + 0.02                      # silent for just over the timeout
+
+
+def _default_sigint() -> None:   # in the child: a shell's background job may have SIGINT ignored
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
+def _race_cli(out: Path, *extra: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "groundstation.cli", "race", "--world", "hil", "--players",
+                             "mpc_cvel", "mpc_sopt", "--laps", "1", "--out", str(out), "--quiet", *extra],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=_default_sigint)
+
+
+def _emulator_events(out: Path, kind: str) -> dict[str, list[float]]:
+    events = json.loads((out / "emulator-metrics.json").read_text())["events"]
+    found: dict[str, list[float]] = {}
+    for e in events:
+        if e["kind"] == kind:
+            found.setdefault(e["drone"], []).append(e["value"])
+    return found
+
+
+def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
+    out = tmp_path / "race"
+    proc = _race_cli(out)
+    try:
+        stdout, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr[-3000:]
+    result = json.loads((out / "result.json").read_text())
+    assert result["world"] == "hil" and result["winner"] in (0, 1, None) and result["reason"]
+    assert any(e["kind"] == "finish" for e in result["events"])
+    hil = result["hil"]
+    assert hil["crashes"] == {} and all(hil["landed"].values())
+    assert set(hil["cpu_percent"]) == {"emulator", "onboard-d0", "onboard-d1", "planner-d0", "planner-d1"}
+    assert all(p["plans"] > 0 for p in result["players"])
+    assert ("Winner" in stdout) or ("Draw" in stdout)
+    assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
+    assert not _pids_mentioning(str(out)), "processes of the race are still running"
+
+
+def test_ctrl_c_lands_and_stops_every_process(tmp_path):
+    out = tmp_path / "race"
+    proc = _race_cli(out)
+    try:
+        deadline = time.monotonic() + 120
+        log = out / "logs" / "planner-d1.log"
+        while time.monotonic() < deadline and not log.exists():
+            time.sleep(0.2)
+        time.sleep(6.0)                                   # the drones are in the air by now
+        os.killpg(proc.pid, signal.SIGINT)                # what a Ctrl-C at the terminal sends
+        _, stderr = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 130, stderr[-3000:]
+    assert "interrupted" in stderr
+    assert not _pids_mentioning(str(out)), "processes of the race are still running"
+    # the emulator's own record: both drones took off, came down softly, none crashed
+    assert set(_emulator_events(out, "armed")) == {"d0", "d1"}
+    touchdowns = _emulator_events(out, "touchdown")
+    assert set(touchdowns) == {"d0", "d1"} and all(v[-1] < 1.0 for v in touchdowns.values())
+    assert not _emulator_events(out, "crash")

@@ -1,0 +1,178 @@
+"""HIL figures (issue 6): onboard loop rate and period jitter, mocap-to-command latency, Zenoh reference latency,
+and the CPU of every process of a two-drone HIL race. Real processes on loopback (``sim_hil run``, ``onboard
+run``, planner nodes), real MAVLink 2 and Zenoh; each prints a table of p50/p90/p99/max and can write JSON.
+
+    python -m tools.bench_hil onboard --seconds 20               # one drone hovering, references streamed at 20 Hz
+    python -m tools.bench_hil race --players mpc_cvel mpc_sopt   # a two-drone race: CPU per process + the above
+    python -m tools.bench_hil onboard --seconds 600 --out runs/bench_hil_soak.json    # a soak run
+
+What is measured, on the monotonic clock every process of one machine shares:
+
+- loop period: time between consecutive IMU-driven control steps of the onboard loop (nominal 2 ms at 500 Hz);
+  jitter is |period - nominal|;
+- mocap-to-command: a pose's capture stamp to the MAVLink rotor command computed from it. ``onboard`` runs the
+  emulator with zero mocap latency (``--mocap-latency``, default 0), so capture = publication and this is the
+  stack's own latency (Zenoh transport + EKF update + control + MAVLink send); ``arrival-to-command`` starts at
+  the onboard's Zenoh callback;
+- reference latency: a reference's publication stamp (just before ``put``) to its arrival in the onboard's
+  callback;
+- CPU per process: user + system time over the race's wall time (100% = one core).
+
+The machine this was written on has two cores shared with other work, so figures vary from run to run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from groundstation.hil_link import DroneLink
+from groundstation.hil_world import DronePlacement, Mesh, start_hil
+from groundstation.outputs import write_json_atomic
+from groundstation.processes import ProcessGroup
+from onboard import protocol as P
+
+ROWS = (("loop period", "period_ms"), ("loop period jitter", "period_jitter_ms"), ("control compute", "compute_ms"),
+        ("mocap-to-command", "mocap_to_command_ms"), ("mocap arrival-to-command", "mocap_arrival_to_command_ms"),
+        ("reference latency", "reference_latency_ms"))
+TARGETS = {"period_jitter_ms": ("p99", 1.0), "mocap_to_command_ms": ("p99", 2.0), "reference_latency_ms": ("p50", 0.3)}
+
+
+def table(metrics: dict[str, dict]) -> str:
+    """One block per onboard process: its loop rate and a p50/p90/p99/max row per figure (ms)."""
+    lines = []
+    for name, m in sorted(metrics.items()):
+        lines.append(f"{name}: loop rate {m.get('loop_rate_hz')} Hz over {m.get('control_steps')} control steps")
+        lines.append(f"  {'ms':<26}{'n':>8}{'p50':>9}{'p90':>9}{'p99':>9}{'max':>9}   target")
+        for label, key in ROWS:
+            row = m.get(key, {})
+            if not row.get("n"):
+                continue
+            target = ""
+            if key in TARGETS:
+                q, limit = TARGETS[key]
+                target = f"{q} <= {limit} ms: {'met' if row[q] <= limit else 'MISSED'}"
+            lines.append(f"  {label:<26}{row['n']:>8}{row['p50']:>9.3f}{row['p90']:>9.3f}{row['p99']:>9.3f}"
+                         f"{row['max']:>9.3f}   {target}")
+    return "\n".join(lines)
+
+
+def _circle_reference(t0_ns: int, t_from: float, duration: float, radius: float, speed: float, height: float,
+                      dt: float = 0.05) -> P.Reference:
+    """A window of a horizontal circle through the origin (centre (radius, 0)), exact derivatives."""
+    w = speed / radius
+    t = t_from + dt * np.arange(round(duration / dt) + 1)
+    c, s = np.cos(w * t), np.sin(w * t)
+    p = np.stack([radius - radius * c, radius * s, np.full_like(t, height)], axis=1)
+    v = np.stack([radius * w * s, radius * w * c, 0 * t], axis=1)
+    a = np.stack([radius * w**2 * c, -radius * w**2 * s, 0 * t], axis=1)
+    jk = np.stack([-radius * w**3 * s, -radius * w**3 * c, 0 * t], axis=1)
+    return P.Reference(t0_ns + round(t_from * 1e9), dt, p, v, a, 0.5 * (jk[1:] + jk[:-1]),
+                       stamp_ns=time.monotonic_ns())
+
+
+def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Path) -> dict:
+    """One drone: take off, fly a circle from streamed references (20 Hz, 2 s windows) for ``seconds``, land."""
+    group = ProcessGroup(work / "logs", stop_timeout_s=5.0)
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    link = None
+    cpu = {}
+    try:
+        start_hil(group, mesh, [DronePlacement("d0", (0.0, 0.0, 0.0))], 0, metrics_dir=work,
+                  mocap_latency_s=mocap_latency_s)
+        link = DroneLink(session, ["d0"])
+        link.wait_alive(["d0"], 60)
+        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "a fresh estimate")
+        assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.ACCEPTED
+        assert link.command("d0", P.CommandKind.TAKEOFF, target=(0.0, 0.0, 1.0)) is P.CommandResult.ACCEPTED
+        link.wait_states(lambda s: s.mode is P.FlightMode.HOVER, 20, "hover")
+        pub = P.reliable_publisher(session, P.reference_key("d0"))
+        cpu0 = {c.name: c.cpu_seconds() for c in group.children}
+        t0 = time.monotonic_ns()
+        wall0 = time.monotonic()
+        while time.monotonic() - wall0 < seconds:
+            t_from = (time.monotonic_ns() - t0) * 1e-9
+            pub.put(_circle_reference(t0, t_from, 2.0, 1.0, speed, 1.0).encode())
+            time.sleep(0.05)
+            if link.state["d0"].mode is not P.FlightMode.TRACKING and time.monotonic() - wall0 > 1.0:
+                raise RuntimeError(f"the drone left tracking: {link.state['d0'].mode.name} {link.state['d0'].flags!r}")
+        wall = time.monotonic() - wall0
+        cpu = {c.name: round(100 * (c.cpu_seconds() - cpu0[c.name]) / wall, 1) for c in group.children}
+        link.command("d0", P.CommandKind.LAND)
+        link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landing")
+    finally:
+        if link is not None:
+            link.close()
+        group.stop_all()
+        session.close()
+    metrics = {"onboard-d0": json.loads((work / "onboard-d0-metrics.json").read_text())}
+    emulator = json.loads((work / "emulator-metrics.json").read_text())
+    return {"kind": "onboard", "seconds": seconds, "mocap_latency_s": mocap_latency_s, "speed_mps": speed,
+            "metrics": metrics, "cpu_percent": cpu, "emulator": {k: emulator[k] for k in ("ticks", "slips",
+                                                                                          "tick_lateness_ms")}}
+
+
+def bench_race(players: list[str], laps: int, seed: int, track: str, work: Path) -> dict:
+    out = work / "race"
+    cmd = [sys.executable, "-m", "groundstation.cli", "race", "--world", "hil", "--players", *players, "--laps",
+           str(laps), "--seed", str(seed), "--track", track, "--out", str(out), "--quiet"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    if proc.returncode != 0:
+        raise RuntimeError(f"the race failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
+    result = json.loads((out / "result.json").read_text())
+    hil = result["hil"]
+    return {"kind": "race", "command": " ".join(cmd[1:]), "winner": result["winner"], "reason": result["reason"],
+            "race_s": hil["timings_s"].get("race_s"), "timings_s": hil["timings_s"], "cpu_percent": hil["cpu_percent"],
+            "crashes": hil["crashes"], "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
+            "solve_ms": {p["planner"]: p.get("solve_ms") for p in result["players"]}}
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="bench_hil", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="kind", required=True)
+    ob = sub.add_parser("onboard", help="one drone flying streamed references")
+    ob.add_argument("--seconds", type=float, default=20.0)
+    ob.add_argument("--mocap-latency", type=float, default=0.0, help="emulated mocap latency, s (default 0)")
+    ob.add_argument("--speed", type=float, default=2.0, help="circle speed, m/s")
+    race = sub.add_parser("race", help="a two-drone HIL race through groundstation race --world hil")
+    race.add_argument("--players", nargs=2, default=["mpc_cvel", "mpc_sopt"])
+    race.add_argument("--laps", type=int, default=1)
+    race.add_argument("--seed", type=int, default=0)
+    race.add_argument("--track", default="lemniscate")
+    for p in (ob, race):
+        p.add_argument("--out", default=None, help="write the figures as JSON here")
+        p.add_argument("--keep", default=None, help="keep the process logs and metrics in this folder")
+    args = parser.parse_args(argv)
+    with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
+        work = Path(args.keep) if args.keep else Path(tmp)
+        work.mkdir(parents=True, exist_ok=True)
+        if args.kind == "onboard":
+            res = bench_onboard(args.seconds, args.mocap_latency, args.speed, work)
+        else:
+            res = bench_race(args.players, args.laps, args.seed, args.track, work)
+    res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
+    print(table(res["metrics"]))
+    print("CPU per process (100% = one core): " + ", ".join(f"{k} {v}%" for k, v in res["cpu_percent"].items()))
+    if args.kind == "race":
+        print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}); crashes {res['crashes'] or 'none'}")
+    else:
+        print(f"emulator: {res['emulator']}")
+    print(f"machine: {res['machine']}")
+    if args.out:
+        write_json_atomic(args.out, res)
+        print(f"Wrote {args.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
