@@ -12,7 +12,7 @@ $(VENV)/.bootstrapped: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
 	$(PIP) install --quiet --upgrade pip
 	$(PIP) install --quiet $(TORCH)
-	$(PIP) install --quiet -e '.[dev,train,hil,tournament]'
+	$(PIP) install --quiet -e '.[dev,train,hil,tournament,view]'
 	touch $@
 
 .venv: $(VENV)/.bootstrapped

@@ -12,12 +12,13 @@ import time
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from groundstation.referee import RaceEvent, RaceResult, Referee
-from planners.plan import Observation, PlanStatus, PlayerState
+from planners.plan import Observation, Plan, PlanStatus, PlayerState
 from planners.planner_config import PlannerConfig, load_planner_config
 from planners.registry import PlannerContext, make_planner
 from planners.rules import Rules, load_rules
@@ -104,19 +105,48 @@ class RaceOutcome:
         return self.result.duration / self.wall_time_s if self.wall_time_s > 0 else float("inf")
 
 
+@dataclass(frozen=True)
+class RaceStart:
+    """What a race is, once set up (handed to a recorder): start progress per player in m, world step in s."""
+
+    setup: RaceSetup
+    track: Track
+    rules: Rules
+    planner_config: PlannerConfig
+    world_config: WorldConfig
+    attacker0: int
+    start_progress: np.ndarray
+    sim_dt_s: float
+
+
+class RaceRecorderHook(Protocol):
+    """What :func:`run_race` tells a recorder (``groundstation.recording.RaceRecorder``). Times are race seconds;
+    ``p``, ``v``, ``a`` are (n, 3) in world ENU, SI."""
+
+    def start(self, race: RaceStart) -> None: ...
+
+    def sample(self, t: float, p: np.ndarray, v: np.ndarray, a: np.ndarray, referee: Referee,
+               events: list[RaceEvent]) -> None: ...
+
+    def plan(self, t: float, player: int, plan: Plan, wall_s: float, cpu_s: float, activation_s: float) -> None: ...
+
+    def finish(self, outcome: RaceOutcome) -> None: ...
+
+
 def run_race(setup: RaceSetup, *, on_tick=None, planner_config: PlannerConfig | None = None,
-             world_config: WorldConfig | None = None) -> RaceOutcome:
+             world_config: WorldConfig | None = None, recorder: RaceRecorderHook | None = None) -> RaceOutcome:
     """Run one race to its end. ``on_tick(t, referee, world, events)`` is called after every step's judging.
+    ``recorder`` (optional) sees the setup, every judged sample, every plan and the outcome.
 
     Numerics run on one BLAS thread: multi-threaded BLAS sums in a varying order, which would make the same
     seed give (slightly) different races, and would hide compute from the thread CPU time async mode uses.
     """
     with threadpool_limits(limits=1):
-        return _run_race(setup, on_tick, planner_config, world_config)
+        return _run_race(setup, on_tick, planner_config, world_config, recorder)
 
 
 def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
-              world_config: WorldConfig | None) -> RaceOutcome:
+              world_config: WorldConfig | None, recorder: RaceRecorderHook | None = None) -> RaceOutcome:
     track = load_track(setup.track)
     rules = load_rules(setup.speed)
     if setup.laps is not None:
@@ -146,6 +176,8 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
     buf_x = np.zeros((max_steps, n, 9))
     buf_prog = np.zeros((max_steps, n))
     buf_att = np.zeros(max_steps, dtype=np.int8)
+    if recorder is not None:
+        recorder.start(RaceStart(setup, track, rules, pcfg, wcfg, grid.attacker0, grid.progress.copy(), dt))
     wall0 = time.perf_counter()
     k = 0
     while True:
@@ -155,6 +187,8 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
         k += 1
         if on_tick is not None:
             on_tick(t, referee, world, events)
+        if recorder is not None:
+            recorder.sample(t, world.positions, world.velocities, world.accelerations, referee, events)
         if referee.finished or k >= max_steps:
             break
         states = tuple(PlayerState(world.positions[i].copy(), world.velocities[i].copy(),
@@ -175,6 +209,8 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
             if plan.message and not plan.status.has_new_plan:
                 log.messages[plan.message] += 1
             activation = quantise_up(t + setup.mode.activation_delay(i, cpu), dt)
+            if recorder is not None:
+                recorder.plan(t, i, plan, wall, cpu, activation)
             if plan.status is not PlanStatus.FAILED:
                 world.submit(i, plan, activation)
             next_obs[i] = quantise_up(setup.mode.next_observation(t, activation, period), dt)
@@ -182,4 +218,7 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
     wall = time.perf_counter() - wall0
     log = RaceLog(buf_t[:k].copy(), buf_x[:k, :, 0:3].copy(), buf_x[:k, :, 3:6].copy(), buf_x[:k, :, 6:9].copy(),
                   buf_prog[:k].copy(), buf_att[:k].copy())
-    return RaceOutcome(setup, track, rules, referee.result(), log, logs, wall, grid.attacker0)
+    outcome = RaceOutcome(setup, track, rules, referee.result(), log, logs, wall, grid.attacker0)
+    if recorder is not None:
+        recorder.finish(outcome)
+    return outcome
