@@ -35,3 +35,8 @@ training:
     lateral_m: 0.4
     speed_min_fraction: 0.0   # from rest (a race starts there) to the planned speed
     speed_max_fraction: 1.0
+  warm_start:               # not in the paper: fit both networks to MPG's equilibria first (groundstation/warm_start.py)
+    states_per_track: 4096
+    passes: 40
+    learning_rate: 1.0e-3
+    workers: 2

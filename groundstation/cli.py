@@ -12,6 +12,8 @@ import sys
 import time
 from pathlib import Path
 
+from groundstation.recording.commands import add_race_arguments, add_replay_parser
+
 EXIT_USAGE = 2
 
 
@@ -78,6 +80,7 @@ def build_parser() -> argparse.ArgumentParser:
     race.add_argument("--world-config", default=None, help="world settings file (default configs/world.yaml)")
     race.add_argument("--out", default=None, help="output folder (default runs/<track>-<speed>-<mode>-seed<N>)")
     race.add_argument("--quiet", action="store_true", help="no live progress line")
+    add_race_arguments(race)
 
     train = sub.add_parser("train", help="train an LMPG policy (paper Alg. 1)",
                            description="Train LMPG by simultaneous gradient play with Alg. 1's data aggregation.")
@@ -116,12 +119,15 @@ def build_parser() -> argparse.ArgumentParser:
     tour.add_argument("--out", required=True, help="tournament folder")
     tour.add_argument("--traces", type=int, default=1, help="starts per pair and track that keep trajectories")
     tour.add_argument("--quiet", action="store_true", help="no progress bar")
+    tour.add_argument("--record", action="store_true",
+                      help="keep one MCAP recording per race in OUT/recordings (off by default, for speed)")
     report = sub.add_parser("report", help="Markdown report and plots of a tournament folder",
                             description="Write DIR/report.md and the plots (win rates by reason, delay sweep, "
                                         "solve times, trajectory overlays) of a tournament folder.")
     report.add_argument("folder", help="a tournament folder (with races.jsonl)")
     report.add_argument("--claims", default=None, help="YAML list of the paper's claims to set beside ours")
     report.add_argument("--title", default=None)
+    add_replay_parser(sub)
     return parser
 
 
@@ -170,7 +176,7 @@ def _tournament(args) -> int:
     if args.address and args.backend != "dask":
         return fail("--address needs --backend dask")
     rows = run_tournament(tasks, args.out, args.workers, progress=not args.quiet, backend=args.backend,
-                          address=args.address, traces_per_track=args.traces)
+                          address=args.address, traces_per_track=args.traces, record=args.record)
     by = ("track",) + (("delays_s",) if args.mode == "delay" else ())
     print(summary_table(rows, by))
     print()
@@ -195,6 +201,10 @@ def main(argv: list[str] | None = None) -> int:
         from groundstation.train import main_train
 
         return main_train(args)
+    if args.command == "replay":
+        from groundstation.recording.commands import run_replay
+
+        return run_replay(args)
     parser.error(f"unknown command {args.command}")
     return EXIT_USAGE
 
@@ -203,6 +213,7 @@ def _race(args) -> int:
     from groundstation.outputs import result_dict, summary_table, write_json_atomic
     from groundstation.plots import plot_trajectories
     from groundstation.race import RaceSetup, run_race
+    from groundstation.recording.commands import race_recorder
     from planners.config import ConfigError
     from planners.registry import is_planner_name, planner_names
     from sim_hil.execution import ExecutionMode
@@ -236,9 +247,16 @@ def _race(args) -> int:
         return race_hil(args, setup, out, fail)
     ticker = _Ticker(args.players, enabled=not args.quiet)
     try:
-        outcome = run_race(setup, on_tick=ticker)
+        recorder, _ = race_recorder(args, out)
+    except (ConfigError, OSError) as exc:
+        return fail(str(exc))
+    try:
+        outcome = run_race(setup, on_tick=ticker, recorder=recorder)
     except (ConfigError, FileNotFoundError) as exc:
         return fail(str(exc))
+    finally:
+        if recorder is not None:
+            recorder.close()
     ticker.close()
     write_json_atomic(out / "result.json", result_dict(outcome))
     outcome.log.save(out / "trajectories.npz")
@@ -246,7 +264,9 @@ def _race(args) -> int:
     plot_trajectories(outcome.track, outcome.log.t, outcome.log.p, outcome.result, list(args.players),
                       out / "trajectories.png", title)
     print(summary_table(outcome))
-    print(f"Wrote {out / 'result.json'}, {out / 'trajectories.png'} and {out / 'trajectories.npz'}")
+    print(f"Wrote {out / 'result.json'}, {out / 'trajectories.png'} and {out / 'trajectories.npz'}"
+          + (f"; the recording {out / 'race.mcap'} (open it in Foxglove, or: groundstation replay)"
+             if args.record else ""))
     return 0
 
 

@@ -76,3 +76,34 @@ def plot_trajectories(track: Track, t: np.ndarray, p: np.ndarray, result: RaceRe
     with atomic_path(path) as tmp:
         fig.savefig(tmp, dpi=110, format="png")
     plt.close(fig)
+
+
+def plot_timing(names: list[str], t: list[np.ndarray], solve_ms: list[np.ndarray], cpu_ms: list[np.ndarray],
+                path: Path | str, title: str = "") -> None:
+    """``timing.png``: each player's planning wall time (and thread CPU time) over race time, and their
+    distributions. ``t`` (s) and the times (ms) per player, one entry per planning step."""
+    from groundstation.outputs import atomic_path
+
+    fig, (over_time, hist) = plt.subplots(1, 2, figsize=(14, 4.6), gridspec_kw={"width_ratios": [1.6, 1]})
+    top = max([1.0] + [float(np.max(s)) for s in solve_ms if len(s)])
+    bins = np.linspace(0.0, top, 50)
+    for k, name in enumerate(names):
+        colour = PLAYER_COLOURS[k % 2]
+        over_time.plot(t[k], solve_ms[k], color=colour, lw=0.8, label=f"player {k}: {name} (wall)")
+        over_time.plot(t[k], cpu_ms[k], color=colour, lw=0.6, ls=":", label=f"player {k}: {name} (CPU)")
+        if len(solve_ms[k]):
+            hist.hist(solve_ms[k], bins=bins, color=colour, alpha=0.5, label=f"player {k}: {name}")
+    over_time.set_xlabel("race time [s]")
+    over_time.set_ylabel("planning time [ms]")
+    over_time.set_title("planning time per step")
+    over_time.legend(loc="upper right", fontsize=8)
+    hist.set_xlabel("planning wall time [ms]")
+    hist.set_ylabel("steps")
+    hist.set_title("distribution")
+    hist.legend(loc="upper right", fontsize=8)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)

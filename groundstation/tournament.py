@@ -26,6 +26,7 @@ import numpy as np
 from groundstation.stats import WinRate
 
 RACES_FILE = "races.jsonl"
+RECORDINGS_DIR = "recordings"
 TRACES_DIR = "traces"
 #: Solve-time histogram bins, ms (log-spaced 0.01 ms .. 10 s): each race stores its counts, so that the
 #: distribution over a whole tournament is their sum.
@@ -87,23 +88,34 @@ def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = 
 
 
 # ----------------------------------------------------------------------------- one race
-def run_task(task: RaceTask, trace_dir: str | None = None) -> dict:
+def run_task(task: RaceTask, trace_dir: str | None = None, record_dir: str | None = None) -> dict:
     """Run one race; its ``result.json`` dictionary with the task's key and fields (events reduced to counts),
     each player's solve-time histogram on ``SOLVE_BINS_MS``; with ``trace_dir`` also its sampled trajectories
-    there (``<trace>.npz``, named in the row)."""
+    there (``<trace>.npz``, named in the row); with ``record_dir`` its MCAP recording there (``<trace>.mcap``)."""
     import hashlib
 
     from groundstation.outputs import result_dict
     from groundstation.race import run_race
 
-    outcome = run_race(task.setup())
+    name = hashlib.sha1(task.key.encode()).hexdigest()[:16]
+    recorder = None
+    if record_dir is not None:
+        from groundstation.recording.recorder import mcap_recorder
+
+        recorder = mcap_recorder(Path(record_dir) / f"{name}.mcap")
+    try:
+        outcome = run_race(task.setup(), recorder=recorder)
+    finally:
+        if recorder is not None:
+            recorder.close()
     out = result_dict(outcome)
     out["event_counts"] = dict(Counter(e["kind"] for e in out.pop("events")))
     for player, log in zip(out["players"], outcome.players, strict=True):
         counts, _ = np.histogram(np.asarray(log.solve_times_s) * 1e3, bins=SOLVE_BINS_MS)
         player["solve_time_histogram"] = counts.tolist()
+    if record_dir is not None:
+        out["recording"] = f"{RECORDINGS_DIR}/{name}.mcap"
     if trace_dir is not None:
-        name = hashlib.sha1(task.key.encode()).hexdigest()[:16]
         Path(trace_dir).mkdir(parents=True, exist_ok=True)
         outcome.log.save(Path(trace_dir) / f"{name}.npz")
         out["trace"] = f"{TRACES_DIR}/{name}.npz"
@@ -172,25 +184,27 @@ def _worker_init() -> None:
 
 
 def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None],
-              trace_dirs: list[str | None] | None = None) -> None:
+              trace_dirs: list[str | None] | None = None, record_dir: str | None = None) -> None:
     """Run ``tasks`` in ``workers`` processes (1: in this process), calling ``on_result`` as races finish."""
     trace_dirs = trace_dirs or [None] * len(tasks)
     if workers <= 1:
         for task, trace in zip(tasks, trace_dirs, strict=True):
-            on_result(run_task(task, trace))
+            on_result(run_task(task, trace, record_dir))
         return
     import multiprocessing as mp
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
                              initializer=_worker_init) as pool:
-        futures = [pool.submit(run_task, task, trace) for task, trace in zip(tasks, trace_dirs, strict=True)]
+        futures = [pool.submit(run_task, task, trace, record_dir)
+                   for task, trace in zip(tasks, trace_dirs, strict=True)]
         for future in as_completed(futures):
             on_result(future.result())
 
 
 def run_dask(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], None], address: str | None = None,
-             local_directory: Path | None = None, trace_dirs: list[str | None] | None = None) -> None:
+             local_directory: Path | None = None, trace_dirs: list[str | None] | None = None,
+             record_dir: str | None = None) -> None:
     """Run ``tasks`` on Dask distributed: a local cluster of ``workers`` single-threaded processes bound to
     127.0.0.1 (scheduler and workers; no dashboard; spill files under ``local_directory``), or the running
     scheduler at ``address`` (``tcp://host:port``), whose workers need this package installed.
@@ -210,7 +224,8 @@ def run_dask(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], No
     else:
         client = Client(address)
     try:
-        futures = client.map(run_task, tasks, trace_dirs or [None] * len(tasks), pure=False)
+        futures = client.map(run_task, tasks, trace_dirs or [None] * len(tasks), [record_dir] * len(tasks),
+                             pure=False)
         for future in as_completed(futures):
             on_result(future.result())
     finally:
@@ -223,10 +238,12 @@ BACKENDS = ("local", "dask")
 
 
 def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, progress: bool = True,
-                   backend: str = "local", address: str | None = None, traces_per_track: int = 1) -> list[dict]:
+                   backend: str = "local", address: str | None = None, traces_per_track: int = 1,
+                   record: bool = False) -> list[dict]:
     """Run the races of ``tasks`` not yet in ``folder`` on ``backend``; all results of these tasks (old and
     new). The first ``traces_per_track`` starts of each pair and track keep their trajectories (for the
-    overlay plots) under ``folder/traces``."""
+    overlay plots) under ``folder/traces``; with ``record``, every race its MCAP file under
+    ``folder/recordings``."""
     if backend not in BACKENDS:
         raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
     folder = Path(folder)
@@ -249,11 +266,12 @@ def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, 
             bar.set_postfix_str(f"{bar.n / max(minutes, 1e-9):.1f} races/min")
 
     trace_dirs = [str(folder / TRACES_DIR) if traced(t, traces_per_track) else None for t in todo]
+    record_dir = str(folder / RECORDINGS_DIR) if record else None
     try:
         if backend == "dask":
-            run_dask(todo, workers, on_result, address, folder / ".dask", trace_dirs)
+            run_dask(todo, workers, on_result, address, folder / ".dask", trace_dirs, record_dir)
         else:
-            run_local(todo, workers, on_result, trace_dirs)
+            run_local(todo, workers, on_result, trace_dirs, record_dir)
     finally:
         if bar is not None:
             bar.close()

@@ -166,6 +166,7 @@ class Trainer:
         self.steps = 0  # gradient steps so far
         self.wall_s = 0.0  # time in rollouts and updates so far, s (over resumes)
         self.history: list[dict] = []
+        self.warm_start_log: dict | None = None  # what the equilibrium warm start did (None: not run)
         self.out = Path(setup.out)
         self.out.mkdir(parents=True, exist_ok=True)
         val_rng = np.random.default_rng(10_000 + setup.seed)  # fixed, independent of training's draws
@@ -173,6 +174,45 @@ class Trainer:
                            for track in self.tracks]
         if setup.resume:
             self._load(Path(setup.resume))
+
+    # ------------------------------------------------------------------ warm start
+    def warm_start(self, log=print) -> dict:
+        """Fit both networks to MPG's equilibria on random game states (``groundstation.warm_start``)."""
+        from groundstation.warm_start import LABEL_FILE, equilibrium_labels, fit, save_labels
+
+        ws = self.settings.training.warm_start
+        started = time.perf_counter()
+        path = self.out / LABEL_FILE
+        cached = dict(np.load(path)) if path.is_file() else {}
+        rng = np.random.default_rng(20_000 + self.setup.seed)  # its own stream: Alg. 1's draws stay as they were
+        states, attacker, targets, solved = [], [], [], 0
+        for tid, track in enumerate(self.tracks):
+            key = f"track{tid}_"
+            draws = [sample_game_state(track, self.game, self.settings.training, rng)
+                     for _ in range(ws.states_per_track)]
+            s = np.stack([d[0] for d in draws])
+            a = np.array([d[1] for d in draws])
+            if key + "states" in cached and np.array_equal(cached[key + "states"], s):
+                y, ok = cached[key + "targets"], cached[key + "ok"]
+            else:
+                t0 = time.perf_counter()
+                y, ok, res = equilibrium_labels(track, self.rules, self.config, s, a, ws.workers)
+                log(f"warm start: {track.name}: MPG labelled {ok.sum()}/{len(ok)} states in "
+                    f"{time.perf_counter() - t0:.0f} s (median residual {np.nanmedian(res):.2g})")
+                cached.update({key + "states": s, key + "targets": y, key + "ok": ok, key + "residual": res})
+                save_labels(path, cached)
+            states.append(s[ok])
+            attacker.append(a[ok])
+            targets.append(y[ok])
+            solved += int(ok.sum())
+        label_s = time.perf_counter() - started
+        history = fit(self.game, states, attacker, targets, ws.passes, self.settings.training.batch_size,
+                      ws.learning_rate, rng, None if self.setup.quiet else log)
+        wall = time.perf_counter() - started
+        self.wall_s += wall
+        self.warm_start_log = {"states": solved, "label_s": round(label_s, 1), "fit_s": round(wall - label_s, 1),
+                               "fit_loss_first": history[0], "fit_loss_last": history[-1]}
+        return self.warm_start_log
 
     # ------------------------------------------------------------------ one epoch
     def collect(self) -> list[list[tuple[np.ndarray, int]]]:
@@ -259,6 +299,9 @@ class Trainer:
 
         tr = self.settings.training
         writer = _tensorboard(self.out)
+        if self.epoch == 0 and self.warm_start_log is None and tr.warm_start.states_per_track > 0:
+            self.warm_start()
+            self._save(self.out / "checkpoint.pt")
         start_epoch = self.epoch
         bar = tqdm(range(start_epoch, tr.epochs), desc="epochs", disable=self.setup.quiet, initial=start_epoch,
                    total=tr.epochs)
@@ -315,6 +358,7 @@ class Trainer:
             "tracks": [t.name for t in self.tracks],
             "speed": self.setup.speed,
             "history": self.history,
+            "warm_start": self.warm_start_log,
             "machine": f"{platform.node()} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)",
         }
 
@@ -335,6 +379,7 @@ class Trainer:
         self.wall_s = float(data.get("wall_time_s", 0.0))
         self.rng.bit_generator.state = data["rng"]
         self.history = list(data.get("history", []))
+        self.warm_start_log = data.get("warm_start")
 
     def _write_metrics(self) -> None:
         keys = sorted({k for row in self.history for k in row}, key=lambda k: (k != "epoch", k))

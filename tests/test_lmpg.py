@@ -194,7 +194,7 @@ def test_batched_cost_equals_the_planners_cost_and_its_gradient_the_finite_diffe
 
 
 # ----------------------------------------------------------------------------- training and the planner
-def _tiny_trainer(out, seed=0, epochs=2, resume=None):
+def _tiny_trainer(out, seed=0, epochs=2, resume=None, warm_states=0):
     from dataclasses import replace
 
     from groundstation.train import Trainer, TrainSetup
@@ -202,7 +202,8 @@ def _tiny_trainer(out, seed=0, epochs=2, resume=None):
 
     base = load_lmpg_settings()
     tr = replace(base.training, episodes_per_epoch=2, start_states_per_epoch=160, batch_size=32, passes_per_epoch=3,
-                 validation_states=64, eval_every=0, epochs=epochs)
+                 validation_states=64, eval_every=0, epochs=epochs,
+                 warm_start=replace(base.training.warm_start, states_per_track=warm_states, passes=100, workers=1))
     settings = replace(base, network=replace(base.network, hidden=(64, 64)), training=tr)
     return Trainer(TrainSetup(("lemniscate",), seed=seed, out=str(out), quiet=True, resume=resume), settings)
 
@@ -214,6 +215,65 @@ def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states
     after = trainer.validate()
     assert after[0] < 0.7 * before[0] and after[1] < 0.7 * before[1], (before, after)
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "metrics.csv").is_file()
+
+
+def test_inputs_are_recovered_exactly_from_a_trajectory():
+    from groundstation.warm_start import inputs_of
+
+    model = load_planner_config().point_mass()
+    rng = np.random.default_rng(1)
+    x0, us = rng.normal(size=NX), rng.normal(size=(model.horizon, 4))
+    assert np.allclose(inputs_of(model.rollout(x0, us), model.dt), us, atol=1e-9)
+
+
+def test_equilibrium_labels_are_the_mpg_solution_and_each_a_best_response():
+    """The warm start's targets, MPG's equilibrium inputs of both players, checked against a second solver: for
+    each player, the SQP's best response to the other's equilibrium trajectory, from the equilibrium and from a
+    cold start, finds nothing better and stays at the equilibrium strategy."""
+    from groundstation.train import sample_game_state
+    from groundstation.warm_start import equilibrium_labels
+    from planners.lmpg.game import LMPGGame
+    from planners.lmpg.settings import load_lmpg_settings
+    from planners.mpc import SinglePlayerProblem
+
+    settings = load_lmpg_settings()
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    game = LMPGGame([track], rules, config, settings.network.shape(), 0)
+    rng = np.random.default_rng(3)
+    draws = [sample_game_state(track, game, settings.training, rng) for _ in range(4)]
+    states, attacker = np.stack([d[0] for d in draws]), np.array([d[1] for d in draws])
+    targets, ok, residual = equilibrium_labels(track, rules, config, states, attacker)
+    assert ok.sum() >= 3, (ok, residual)
+    model = config.point_mass()
+    problem = SinglePlayerProblem(track, rules, config, timed=False)
+    limit = config.actuation_limits(rules).input_bounds()[1]
+    for b in np.flatnonzero(ok & (residual <= config.mpg.tolerance)):
+        xs = [model.rollout(problem.state_of(_player(states[b, i])), targets[b, i]) for i in range(2)]
+        for i in range(2):
+            other = xs[1 - i]
+            att = bool(attacker[b] == i)
+            kw = dict(attacker=att, collision=att, v_theta_opp=0.0)
+            ref = problem.solve(0.0, xs[i][0], other[1:, 0:3], us_guess=targets[b, i], **kw)
+            fresh = problem.solve(0.0, xs[i][0], other[1:, 0:3], us_guess=np.zeros_like(targets[b, i]), **kw)
+            assert ref.cost <= fresh.cost + 1e-6 + 0.05 * abs(fresh.cost), (b, i, ref.cost, fresh.cost)
+            # the SQP started at the equilibrium strategy barely moves: its first-order conditions hold already
+            assert np.max(np.abs(ref.us - targets[b, i]) / limit) < 0.05, (b, i)
+
+
+def _player(x):
+    from planners.plan import PlayerState
+
+    return PlayerState(x[0:3], x[3:6], x[6:9], float(x[9]))
+
+
+def test_the_warm_start_fits_the_networks_to_the_equilibria(tmp_path):
+    trainer = _tiny_trainer(tmp_path, warm_states=24)
+    log = trainer.warm_start(log=lambda _: None)
+    assert log["states"] >= 20
+    assert log["fit_loss_last"] < 0.5 * log["fit_loss_first"], log
+    assert (tmp_path / "warm_start.npz").is_file()
+    again = _tiny_trainer(tmp_path, warm_states=24)  # the cached labels are reused, not recomputed
+    assert again.warm_start(log=lambda _: None)["label_s"] < 0.5 * max(log["label_s"], 0.2)
 
 
 def test_training_is_deterministic_and_resumes_where_it_stopped(tmp_path):

@@ -64,6 +64,23 @@ class StartSampling:
 
 
 @dataclass(frozen=True)
+class WarmStartSettings:
+    """Equilibrium warm start (``groundstation.warm_start``; not in the paper): fit the networks to MPG's Nash
+    equilibria on random game states before Alg. 1."""
+
+    states_per_track: int      # game states labelled by MPG per track (0: no warm start)
+    passes: int                # least-squares passes over them
+    learning_rate: float       # Adam's, decayed to 0 by a cosine over the passes
+    workers: int               # labelling processes
+
+    def __post_init__(self):
+        require(self.states_per_track >= 0, "states_per_track", "must be >= 0")
+        require(self.passes >= 1, "passes", "must be >= 1")
+        require(self.learning_rate > 0, "learning_rate", "must be positive")
+        require(self.workers >= 1, "workers", "must be >= 1")
+
+
+@dataclass(frozen=True)
 class TrainingSettings:
     epochs: int
     episodes_per_epoch: int
@@ -88,6 +105,7 @@ class TrainingSettings:
     eval_races: int
     eval_laps: int
     start: StartSampling
+    warm_start: WarmStartSettings
 
     def __post_init__(self):
         for name in ("epochs", "episodes_per_epoch", "batch_size", "passes_per_epoch", "validation_states"):
