@@ -1,6 +1,7 @@
 # The fast point-mass world (design.md §1, §7). SI units.
 sim_dt_s: 0.01            # plant and low-level tracker at 100 Hz
 input_noise_std: 0.0      # Gaussian jerk noise on the plant input, m/s^3 (0: none); --noise overrides
+no_plan_timeout_s: 0.1    # a drone left this long without a valid plan (its last one ran out) loses the race
 tracker:                  # reference-tracking linear MPC, a QP per step (proxsuite)
   horizon: 10
   dt_s: 0.02              # 0.2 s look-ahead

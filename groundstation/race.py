@@ -171,6 +171,7 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
     period = pcfg.model.replan_period_s
     dt = world.dt
     next_obs = [0.0] * n
+    plan_ran_out: list[float | None] = [None] * n  # when each player's last plan ran out, if it has
     max_steps = int(np.ceil(rules.max_race_time_s / dt)) + 2
     buf_t = np.zeros(max_steps)
     buf_x = np.zeros((max_steps, n, 9))
@@ -183,6 +184,14 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
     while True:
         t = world.t
         events: list[RaceEvent] = referee.update(t, world.positions, world.velocities)
+        for i in range(n):  # a drone whose last plan ran out flies on nothing: it loses (win reason no valid plan)
+            if world.active[i] is None or world.has_valid_plan(i):
+                plan_ran_out[i] = None
+            elif plan_ran_out[i] is None:
+                plan_ran_out[i] = t
+            elif t - plan_ran_out[i] >= wcfg.no_plan_timeout_s - 1e-9:
+                events += referee.no_valid_plan(t, i, f"no valid plan for {t - plan_ran_out[i]:.2f} s "
+                                                      f"({logs[i].statuses.get('failed', 0)} failed planning steps)")
         buf_t[k], buf_x[k], buf_prog[k], buf_att[k] = t, world.states, referee.progress, referee.attacker
         k += 1
         if on_tick is not None:

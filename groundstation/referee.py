@@ -34,13 +34,13 @@ from planners.rules import Rules
 from planners.track import Track
 
 RULE_REASONS = {"R3": "opponent_collision", "R4": "opponent_gate", "R5": "opponent_track_limit",
-                "R6": "opponent_speed_limit"}
+                "R6": "opponent_speed_limit", "NP": "opponent_no_valid_plan"}
 
 
 @dataclass(frozen=True)
 class Violation:
     player: int
-    rule: str        # "R3" .. "R6"
+    rule: str        # "R3" .. "R6", or "NP": left without a valid plan
     t: float
     detail: str
 
@@ -164,6 +164,17 @@ class Referee:
             self._check_overtake(t, new)
             self._check_finish(t, new)
         self._t_prev, self._p_prev, self.t = t, p.copy(), t
+        self.events.extend(new)
+        return new
+
+    def no_valid_plan(self, t: float, player: int, detail: str) -> list[RaceEvent]:
+        """End the race: ``player`` is left without a valid plan (its last one ran out), which loses it (win
+        reason ``opponent_no_valid_plan``; rule "NP", ours — the paper counts it among its win reasons)."""
+        if self.finished:
+            return []
+        new: list[RaceEvent] = []
+        self._violate(player, "NP", t, detail, new)
+        self._finish_if_violated(t, new)
         self.events.extend(new)
         return new
 

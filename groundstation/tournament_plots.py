@@ -21,6 +21,7 @@ REASON_STYLE = {  # colour shade and hatch per win reason; collision wins hatche
     "opponent_track_limit": ("..", 0.55),
     "opponent_speed_limit": ("xx", 0.45),
     "opponent_gate": ("\\\\", 0.35),
+    "opponent_no_valid_plan": ("oo", 0.25),
 }
 COLOURS = ("#2070ba", "#c13037")
 

@@ -47,12 +47,14 @@ class StartSettings:
 class WorldConfig:
     sim_dt_s: float             # plant and tracker step, s (100 Hz)
     input_noise_std: float      # Gaussian noise on the applied jerk, m/s^3 per axis (0: none)
+    no_plan_timeout_s: float    # a drone whose last plan ran out this long ago loses the race ("no valid plan")
     tracker: TrackerSettings
     start: StartSettings
 
     def __post_init__(self):
         require(self.sim_dt_s > 0, "sim_dt_s", "must be positive")
         require(self.input_noise_std >= 0, "input_noise_std", "must be >= 0")
+        require(self.no_plan_timeout_s >= 0, "no_plan_timeout_s", "must be >= 0")
 
 
 def load_world_config(path: str | Path | None = None) -> WorldConfig:

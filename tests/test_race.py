@@ -106,3 +106,37 @@ def test_same_seed_same_race_and_swap_changes_it():
                            noise=1.0))
     assert c.attacker0 == 1
     np.testing.assert_allclose(c.log.p[0, 0], a.log.p[0, 1])
+
+
+class _FailsAfter:
+    """A real MPC that stops producing plans (FAILED) after its first few: a planner whose solver breaks."""
+
+    def __init__(self, inner, good_steps: int):
+        self.inner, self.good, self.name = inner, good_steps, "breaks"
+
+    def reset(self):
+        self.inner.reset()
+
+    def plan(self, obs):
+        from planners.plan import Plan, PlanStatus
+
+        if self.good > 0:
+            self.good -= 1
+            return self.inner.plan(obs)
+        x = self.inner.plan(obs)
+        return Plan(obs.t, x.dt, x.states, x.inputs, PlanStatus.FAILED, None, 0, 0.0, float("nan"), "broken")
+
+
+def test_a_player_left_without_a_valid_plan_loses_once_its_last_plan_runs_out():
+    from planners.mpc import make_mpc_cvel
+    from planners.registry import register
+
+    register("breaks", lambda ctx: _FailsAfter(make_mpc_cvel(ctx), 10))
+    out = run_race(RaceSetup(("mpc_cvel", "breaks"), "lemniscate", "high", ExecutionMode("sync"), seed=0, laps=1))
+    res = out.result
+    assert res.winner == 0 and res.reason == "opponent_no_valid_plan", res
+    (violation,) = res.violations
+    assert violation.player == 1 and violation.rule == "NP"
+    # its 10th plan started at 0.45 s and lasts the horizon (2 s); the timeout of configs/world.yaml follows
+    horizon = 20 * 0.1
+    assert 0.45 + horizon <= violation.t <= 0.45 + horizon + 0.1 + 0.02
