@@ -8,6 +8,7 @@ emulator:
   truth_rate_hz: 100.0           # sim/<drone>/truth
   max_catch_up_steps: 50         # physics steps done at most per wake-up when the loop fell behind
   scheduling_priority: 10        # SCHED_FIFO priority of the emulator process (0: normal scheduling; falls back to it if refused)
+  zenoh_thread_priority: 0       # SCHED_FIFO priority of its Zenoh threads (0: the loop's); 11 cut mocap latency 0.3 ms but its threads then delayed the IMU stream (onboard period jitter p99 0.3 -> 1.1 ms; tools/bench_hil)
   imu:
     rate_hz: 500.0               # HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS
     accel_noise_std_mps2: 0.05   # white noise per sample

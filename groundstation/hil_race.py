@@ -135,11 +135,13 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             ref_session = P.open_session(listen_r, connect_r)
             referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress)
             cpu0 = {c.name: c.cpu_seconds() for c in group.children}
+            own0 = time.process_time()   # this process: the referee node's thread and the drone link
             race_wall0 = time.monotonic()
             referee.start()
             _watch(link, referee, drones, group, rules, options)
             race_wall = time.monotonic() - race_wall0
             cpu = {c.name: _cpu_percent(cpu0.get(c.name), c.cpu_seconds(), race_wall) for c in group.children}
+            cpu["groundstation"] = _cpu_percent(own0, time.process_time(), race_wall)
             timings["race_s"] = round(race_wall, 3)
             land_wall0 = time.monotonic()
             landed = _land_all(link, drones, settings)

@@ -29,6 +29,18 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def set_realtime(priority: int) -> str:
+    """SCHED_FIFO at ``priority`` for the calling thread (0: normal scheduling); a message if refused."""
+    try:
+        if priority > 0:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        elif os.sched_getscheduler(0) != os.SCHED_OTHER:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except (PermissionError, OSError, AttributeError) as exc:
+        return f"real-time priority {priority} refused ({exc}); running with normal scheduling"
+    return ""
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from onboard import protocol as P
@@ -48,11 +60,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("fc_port", "port"):
         if not 1024 <= getattr(args, name) <= 65535:
             return fail(f"--{name.replace('_', '-')} must be in 1024..65535")
-    if cfg.loop.scheduling_priority > 0:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.loop.scheduling_priority))
-        except (PermissionError, OSError) as exc:
-            print(f"onboard run: warning: real-time priority refused ({exc})", file=sys.stderr)
+    # Zenoh's runtime threads (started with the session) and callback threads (started with each subscriber)
+    # inherit the scheduling of the thread that creates them: create them at zenoh_thread_priority, then put
+    # this (the loop's) thread at scheduling_priority.
+    loop_priority = cfg.loop.scheduling_priority
+    warning = set_realtime(cfg.loop.zenoh_thread_priority or loop_priority)
     from onboard.mavlink_link import FlightControllerLink
     from onboard.node import OnboardNode
 
@@ -62,6 +74,9 @@ def main(argv: list[str] | None = None) -> int:
         return fail(f"cannot bind UDP port {args.port}: {exc}")
     session = P.open_session(args.zenoh_listen, args.zenoh_connect)
     node = OnboardNode(args.drone, cfg, vehicle, link, session)
+    warning = warning or set_realtime(loop_priority)
+    if warning:
+        print(f"onboard run: warning: {warning}", file=sys.stderr)
 
     def on_signal(signum, frame):
         node.stop.set()

@@ -80,6 +80,7 @@ class OnboardNode:
         self.pose_wake_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.kill_arrivals_ns: list[int] = []
         self.controls = 0
+        self.estimator_resets = 0
 
     def _callback(self, kind: str):
         decode = self._decoders[kind]
@@ -190,6 +191,7 @@ class OnboardNode:
         if sp.motors is Motors.OFF or not self.est.initialized:
             if sp.motors is Motors.OFF and self.est.diverged and self.sup.on_ground:
                 self.est.reset()   # a diverged filter on the ground starts afresh from the next pose
+                self.estimator_resets += 1
             return None
         if sp.motors is Motors.IDLE:
             self.link.send_rotors(np.full(4, self.cfg.safety.idle_command), now)
@@ -246,7 +248,8 @@ class OnboardNode:
             "reference_latency_ms": _pct(self.reference_latency_ns),
             "kill_to_command_ms": _pct(self.kill_latency_ns),
             "kill_arrivals_ns": self.kill_arrivals_ns,
-            "estimator": dict(self.est.counts),
+            "estimator": dict(self.est.counts),        # since the last reset
+            "estimator_resets": self.estimator_resets,
             "rejected_messages": {k: dict(d.rejected) for k, d in self._decoders.items()},
             "references": {"accepted": self.sup.references_accepted, "refused": self.sup.references_refused},
             "mavlink_imu": self.link.imu_count,

@@ -60,9 +60,11 @@ class LoopSettings:
     state_rate_hz: float
     max_dt_s: float
     scheduling_priority: int
+    zenoh_thread_priority: int
 
     def __post_init__(self):
         require(self.nominal_rate_hz > 0, "nominal_rate_hz", "must be positive")
+        require(0 <= self.zenoh_thread_priority <= 99, "zenoh_thread_priority", "must be in 0..99 (0: the loop's)")
         require(self.state_rate_hz > 0, "state_rate_hz", "must be positive")
         require(self.max_dt_s > 0, "max_dt_s", "must be positive")
         require(0 <= self.scheduling_priority <= 99, "scheduling_priority", "must be in 0..99 (0: normal)")

@@ -20,14 +20,25 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
 
 from onboard import protocol as P
+from onboard.cli import set_realtime
 from sim_hil.flight_controller import FlightControllerEmulator
 from sim_hil.hil_config import EmulatorConfig, VehicleParams
 from sim_hil.quadrotor import Quadrotor
+
+
+def _pct(values_ns) -> dict:
+    if len(values_ns) == 0:
+        return {"n": 0}
+    a = np.asarray(values_ns, dtype=float) * 1e-6
+    p50, p90, p99 = np.percentile(a, [50, 90, 99])
+    return {"n": int(a.size), "p50": round(float(p50), 4), "p90": round(float(p90), 4),
+            "p99": round(float(p99), 4), "max": round(float(a.max()), 4)}
 
 
 @dataclass(frozen=True)
@@ -92,6 +103,7 @@ class Emulator:
         self._tie = 0
         self.stop = threading.Event()
         self.lateness_ns: list[int] = []
+        self.pose_delay_ns: deque = deque(maxlen=200_000)    # a pose's put: how late after capture + latency
         self.slips = 0
         self.ticks = 0
 
@@ -131,7 +143,8 @@ class Emulator:
                 for fd in ready:
                     socks[fd].fc.receive(now)
             while self._pending and self._pending[0][0] <= now:
-                _, _, drone, payload = heapq.heappop(self._pending)
+                due, _, drone, payload = heapq.heappop(self._pending)
+                self.pose_delay_ns.append(time.monotonic_ns() - due)
                 drone.pose_pub.put(payload)
             if now < next_tick:
                 continue
@@ -147,12 +160,14 @@ class Emulator:
                         report = d.quad.step(dt)
                         if report.touchdown_speed is not None:
                             self._touchdown(d, report.touchdown_speed, report.crashed, now)
-                for d in self.drones:
-                    d.fc.tick(next_tick, now)
+                # the cameras see the bodies at the tick: capture (and, without latency, publish) before the
+                # flight controllers spend time encoding their sensor messages
                 if next_tick >= next_mocap:
                     next_mocap += mocap_period
                     for d in self.drones:
                         self._capture(d, next_tick, latency)
+                for d in self.drones:
+                    d.fc.tick(next_tick, now)
                 if next_tick >= next_truth:
                     next_truth += truth_period
                     for d in self.drones:
@@ -187,6 +202,7 @@ class Emulator:
         d.pose_seq += 1
         payload = P.MocapPose(sim_ns, p, q, d.pose_seq).encode()
         if latency == 0:
+            self.pose_delay_ns.append(time.monotonic_ns() - sim_ns)
             d.pose_pub.put(payload)
         else:
             self._tie += 1
@@ -209,23 +225,13 @@ class Emulator:
         pct = (lambda q: round(float(np.percentile(late, q)), 4)) if late.size else (lambda q: None)
         return {"ticks": self.ticks, "slips": self.slips, "tick_lateness_ms": {"p50": pct(50), "p99": pct(99),
                 "max": round(float(late.max()), 4) if late.size else None},
+                "pose_publish_delay_ms": _pct(self.pose_delay_ns),
                 "fault_rejected": dict(self._fault.rejected),
                 "commands": {d.spec.name: d.fc.commands_received for d in self.drones},
                 "events": self.events[-1000:]}
 
 
 # ------------------------------------------------------------------------------------------------ command line
-def set_realtime(priority: int) -> str:
-    """SCHED_FIFO at ``priority`` for this process (and the threads it starts later); a message if refused."""
-    if priority <= 0:
-        return ""
-    import os
-
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-    except (PermissionError, OSError, AttributeError) as exc:
-        return f"real-time priority {priority} refused ({exc}); running with normal scheduling"
-    return ""
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,15 +271,18 @@ def main(argv: list[str] | None = None) -> int:
         vehicle = load_vehicle(args.vehicle or cfg.vehicle)
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         return fail(str(exc))
-    warning = set_realtime(cfg.scheduling_priority)
-    if warning:
-        print(f"sim_hil run: warning: {warning}", file=sys.stderr)
+    # Zenoh threads inherit the creating thread's scheduling: create them (session, subscribers) at
+    # zenoh_thread_priority, then run the loop at scheduling_priority.
+    warning = set_realtime(cfg.zenoh_thread_priority or cfg.scheduling_priority)
     session = P.open_session(args.zenoh_listen, args.zenoh_connect)
     try:
         emulator = Emulator(cfg, vehicle, specs, session, args.seed)
     except OSError as exc:
         session.close()
         return fail(f"cannot open a MAVLink port: {exc}")
+    warning = warning or set_realtime(cfg.scheduling_priority)
+    if warning:
+        print(f"sim_hil run: warning: {warning}", file=sys.stderr)
 
     def on_signal(signum, frame):
         emulator.stop.set()

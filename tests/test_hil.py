@@ -248,7 +248,8 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     assert any(e["kind"] == "finish" for e in result["events"])
     hil = result["hil"]
     assert hil["crashes"] == {} and all(hil["landed"].values())
-    assert set(hil["cpu_percent"]) == {"emulator", "onboard-d0", "onboard-d1", "planner-d0", "planner-d1"}
+    assert set(hil["cpu_percent"]) == {"emulator", "onboard-d0", "onboard-d1", "planner-d0", "planner-d1",
+                                       "groundstation"}
     assert all(p["plans"] > 0 for p in result["players"])
     assert ("Winner" in stdout) or ("Draw" in stdout)
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}

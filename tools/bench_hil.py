@@ -26,7 +26,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import subprocess
 import sys
 import tempfile
 import time
@@ -39,10 +38,11 @@ from groundstation.hil_world import DronePlacement, Mesh, start_hil
 from groundstation.outputs import write_json_atomic
 from groundstation.processes import ProcessGroup
 from onboard import protocol as P
+from onboard.node import _pct
 
 ROWS = (("loop period", "period_ms"), ("loop period jitter", "period_jitter_ms"), ("control compute", "compute_ms"),
         ("mocap-to-command", "mocap_to_command_ms"), ("mocap arrival-to-command", "mocap_arrival_to_command_ms"),
-        ("reference latency", "reference_latency_ms"))
+        ("reference latency", "reference_latency_ms"), ("mocap-to-idle-process", "mocap_to_bench_process_ms"))
 TARGETS = {"period_jitter_ms": ("p99", 1.0), "mocap_to_command_ms": ("p99", 2.0), "reference_latency_ms": ("p50", 0.3)}
 
 
@@ -79,7 +79,8 @@ def _circle_reference(t0_ns: int, t_from: float, duration: float, radius: float,
                        stamp_ns=time.monotonic_ns())
 
 
-def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Path) -> dict:
+def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Path, hil_config: str | None = None,
+                  onboard_config: str | None = None) -> dict:
     """One drone: take off, fly a circle from streamed references (20 Hz, 2 s windows) for ``seconds``, land."""
     group = ProcessGroup(work / "logs", stop_timeout_s=5.0)
     mesh = Mesh()
@@ -88,8 +89,8 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
     link = None
     cpu = {}
     try:
-        start_hil(group, mesh, [DronePlacement("d0", (0.0, 0.0, 0.0))], 0, metrics_dir=work,
-                  mocap_latency_s=mocap_latency_s)
+        start_hil(group, mesh, [DronePlacement("d0", (0.0, 0.0, 0.0))], 0, hil_config, onboard_config, work,
+                  mocap_latency_s)
         link = DroneLink(session, ["d0"])
         link.wait_alive(["d0"], 60)
         link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "a fresh estimate")
@@ -97,6 +98,17 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
         assert link.command("d0", P.CommandKind.TAKEOFF, target=(0.0, 0.0, 1.0)) is P.CommandResult.ACCEPTED
         link.wait_states(lambda s: s.mode is P.FlightMode.HOVER, 20, "hover")
         pub = P.reliable_publisher(session, P.reference_key("d0"))
+        # the same poses as seen by this (otherwise idle) process: how much of mocap-to-command is transport
+        pose_ages: list[int] = []
+        decode = P.Decoder(P.MocapPose)
+
+        def on_pose(sample) -> None:
+            arrival = time.monotonic_ns()
+            msg = decode(sample.payload.to_bytes())
+            if msg is not None:
+                pose_ages.append(arrival - msg.stamp_ns)
+
+        pose_sub = session.declare_subscriber(P.mocap_pose_key("d0"), on_pose)
         cpu0 = {c.name: c.cpu_seconds() for c in group.children}
         t0 = time.monotonic_ns()
         wall0 = time.monotonic()
@@ -108,6 +120,7 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
                 raise RuntimeError(f"the drone left tracking: {link.state['d0'].mode.name} {link.state['d0'].flags!r}")
         wall = time.monotonic() - wall0
         cpu = {c.name: round(100 * (c.cpu_seconds() - cpu0[c.name]) / wall, 1) for c in group.children}
+        pose_sub.undeclare()
         link.command("d0", P.CommandKind.LAND)
         link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landing")
     finally:
@@ -116,25 +129,36 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
         group.stop_all()
         session.close()
     metrics = {"onboard-d0": json.loads((work / "onboard-d0-metrics.json").read_text())}
+    metrics["onboard-d0"]["mocap_to_bench_process_ms"] = _pct(pose_ages)
     emulator = json.loads((work / "emulator-metrics.json").read_text())
     return {"kind": "onboard", "seconds": seconds, "mocap_latency_s": mocap_latency_s, "speed_mps": speed,
             "metrics": metrics, "cpu_percent": cpu, "emulator": {k: emulator[k] for k in ("ticks", "slips",
-                                                                                          "tick_lateness_ms")}}
+                                                                                          "tick_lateness_ms",
+                                                                                          "pose_publish_delay_ms")}}
 
 
-def bench_race(players: list[str], laps: int, seed: int, track: str, work: Path) -> dict:
+def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_latency_s: float, work: Path,
+               hil_config: str | None = None, onboard_config: str | None = None) -> dict:
+    """The race ``groundstation race --world hil`` runs (:func:`groundstation.hil_race.run_hil_race`, the same
+    processes), with the emulated mocap latency set (default 0, so mocap-to-command is the stack's own)."""
+    from groundstation.hil_race import HilOptions, run_hil_race
+    from groundstation.outputs import percentiles_ms
+    from groundstation.race import RaceSetup
+
     out = work / "race"
-    cmd = [sys.executable, "-m", "groundstation.cli", "race", "--world", "hil", "--players", *players, "--laps",
-           str(laps), "--seed", str(seed), "--track", track, "--out", str(out), "--quiet"]
-    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
-    if proc.returncode != 0:
-        raise RuntimeError(f"the race failed ({proc.returncode}):\n{proc.stderr[-3000:]}")
-    result = json.loads((out / "result.json").read_text())
-    hil = result["hil"]
-    return {"kind": "race", "command": " ".join(cmd[1:]), "winner": result["winner"], "reason": result["reason"],
+    setup = RaceSetup(tuple(players), track=track, laps=laps, seed=seed)
+    outcome = run_hil_race(setup, HilOptions("hil", out, hil_config=hil_config, onboard_config=onboard_config,
+                                             mocap_latency_s=mocap_latency_s))
+    hil = outcome.hil
+    emulator = json.loads((out / "emulator-metrics.json").read_text())
+    return {"kind": "race", "players": players, "laps": laps, "seed": seed, "track": track,
+            "mocap_latency_s": mocap_latency_s, "winner": outcome.result.winner, "reason": outcome.result.reason,
             "race_s": hil["timings_s"].get("race_s"), "timings_s": hil["timings_s"], "cpu_percent": hil["cpu_percent"],
-            "crashes": hil["crashes"], "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
-            "solve_ms": {p["planner"]: p.get("solve_ms") for p in result["players"]}}
+            "crashes": hil["crashes"], "landed": hil["landed"],
+            "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
+            "solve_ms": {f"P{i} {pl.planner}": percentiles_ms(pl.solve_times_s)
+                         for i, pl in enumerate(outcome.players)},
+            "emulator": {k: emulator[k] for k in ("ticks", "slips", "tick_lateness_ms", "pose_publish_delay_ms")}}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -149,24 +173,31 @@ def main(argv: list[str] | None = None) -> int:
     race.add_argument("--laps", type=int, default=1)
     race.add_argument("--seed", type=int, default=0)
     race.add_argument("--track", default="lemniscate")
+    race.add_argument("--mocap-latency", type=float, default=0.0, help="emulated mocap latency, s (default 0)")
     for p in (ob, race):
         p.add_argument("--out", default=None, help="write the figures as JSON here")
         p.add_argument("--keep", default=None, help="keep the process logs and metrics in this folder")
+        p.add_argument("--hil-config", default=None, help="emulator settings (default configs/hil.yaml)")
+        p.add_argument("--onboard-config", default=None, help="onboard settings (default configs/onboard.yaml)")
     args = parser.parse_args(argv)
     with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
         work = Path(args.keep) if args.keep else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         if args.kind == "onboard":
-            res = bench_onboard(args.seconds, args.mocap_latency, args.speed, work)
+            res = bench_onboard(args.seconds, args.mocap_latency, args.speed, work, args.hil_config,
+                                args.onboard_config)
         else:
-            res = bench_race(args.players, args.laps, args.seed, args.track, work)
+            res = bench_race(args.players, args.laps, args.seed, args.track, args.mocap_latency, work, args.hil_config,
+                             args.onboard_config)
     res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
     print(table(res["metrics"]))
     print("CPU per process (100% = one core): " + ", ".join(f"{k} {v}%" for k, v in res["cpu_percent"].items()))
     if args.kind == "race":
-        print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}); crashes {res['crashes'] or 'none'}")
-    else:
-        print(f"emulator: {res['emulator']}")
+        print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}); crashes {res['crashes'] or 'none'}"
+              f"; landed {res['landed']}")
+        print("planner solve ms: " + "; ".join(f"{k} p50 {v['p50']} p99 {v['p99']} max {v['max']}"
+                                               for k, v in res["solve_ms"].items()))
+    print(f"emulator: {res['emulator']}")
     print(f"machine: {res['machine']}")
     if args.out:
         write_json_atomic(args.out, res)
