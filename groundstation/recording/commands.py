@@ -71,6 +71,7 @@ def race_recorder(args, out: Path):
     from groundstation.recording.config import load_recording_config
     from groundstation.recording.mcap_sink import McapSink
     from groundstation.recording.recorder import LATCHED_TOPICS, RaceRecorder
+    from groundstation.recording.schemas import race_topics
     from planners.config import ConfigError, FieldError
 
     config = load_recording_config(args.recording_config)
@@ -93,6 +94,8 @@ def race_recorder(args, out: Path):
         except ImportError as exc:
             raise OSError(f"--view needs foxglove-sdk (pip install -e '.[view]'): {exc}") from exc
         live = LiveView(config.live, latched=LATCHED_TOPICS)
+        for topic in race_topics(len(args.players)):  # advertised before any viewer can connect
+            live.declare(topic)
         sinks.append(live)
         print(f"live view: open Foxglove, 'Open connection', Foxglove WebSocket ws://{config.live.host}:{live.port}",
               file=sys.stderr)
