@@ -72,8 +72,9 @@ def race_hil(args, setup, out: Path, fail) -> int:
     for name, m in sorted(hil["metrics"].items()):
         if name.startswith("onboard-"):
             print(f"{name}: loop {m.get('loop_rate_hz')} Hz, period jitter p99 {m['period_jitter_ms'].get('p99')} ms, "
-                  f"mocap-to-command p99 {m['mocap_to_command_ms'].get('p99')} ms, reference latency p50 "
-                  f"{m['reference_latency_ms'].get('p50')} ms")
+                  f"mocap capture-to-command p99 {m['mocap_to_command_ms'].get('p99')} ms (with the mocap's own "
+                  f"latency), arrival-to-command p99 {m['mocap_arrival_to_command_ms'].get('p99')} ms, reference "
+                  f"latency p50 {m['reference_latency_ms'].get('p50')} ms")
     if hil["crashes"]:
         print(f"CRASHES: {hil['crashes']}")
     print(f"Stages (s): {hil['timings_s']}; total wall time {time.monotonic() - wall0:.1f} s")
