@@ -325,7 +325,12 @@ def _listen(port: int, expect: int, tmp_path: Path):
     out = tmp_path / f"received{port}.json"
     proc = subprocess.Popen([sys.executable, str(ROOT / "tests" / "zenoh_listener.py"), f"tcp/127.0.0.1:{port}",
                              "**", str(expect), str(out)], stdout=subprocess.PIPE, text=True, cwd=ROOT)
-    assert proc.stdout.readline().strip() == "ready"
+    try:
+        assert proc.stdout.readline().strip() == "ready"
+    except BaseException:
+        proc.kill()
+        proc.wait()
+        raise
     return proc, out
 
 
@@ -391,11 +396,13 @@ def test_publish_loops_until_interrupted(recorded, tmp_path):
     assert len(expected) > 10
     port = _free_port()
     listener, out = _listen(port, 3 * len(expected), tmp_path)
-    publisher = subprocess.Popen([*GROUNDSTATION, "replay", str(path), "--publish", "--connect",
-                                  f"tcp/127.0.0.1:{port}", "--rate", "4", "--start", "1", "--end", "1.25",
-                                  "--topics", *options.topics, "--loop", "--wait", "10"],
-                                 cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    procs = [listener]
     try:
+        publisher = subprocess.Popen([*GROUNDSTATION, "replay", str(path), "--publish", "--connect",
+                                      f"tcp/127.0.0.1:{port}", "--rate", "4", "--start", "1", "--end", "1.25",
+                                      "--topics", *options.topics, "--loop", "--wait", "10"],
+                                     cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        procs.append(publisher)
         assert listener.wait(timeout=60) == 0
         assert publisher.poll() is None  # still looping
         publisher.send_signal(signal.SIGINT)
@@ -403,7 +410,7 @@ def test_publish_loops_until_interrupted(recorded, tmp_path):
         assert publisher.returncode == 0, err
         assert "interrupted" in err
     finally:
-        for proc in (listener, publisher):
+        for proc in procs:
             if proc.poll() is None:
                 proc.kill()
                 proc.wait()
