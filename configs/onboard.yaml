@@ -6,6 +6,10 @@ loop:
   max_dt_s: 0.01                     # an IMU gap longer than this is not integrated in one step
   scheduling_priority: 10            # SCHED_FIFO priority of the process (0: normal scheduling; falls back to it if refused)
   zenoh_thread_priority: 11          # SCHED_FIFO priority of the Zenoh runtime and callback threads: above the loop's, so that a pose or a command moves while the loop computes (0: the loop's; tools/bench_hil measured a small gain, mocap-to-command p99 2.2 -> 2.1 ms)
+link:                                # MAVLink from the flight controller: a value beyond these is corrupt (dropped, counted)
+  imu_max_accel_mps2: 160.0          # the IMU's range (+-16 g)
+  imu_max_rate_radps: 35.0           # (+-2000 deg/s)
+  max_rotor_radps: 10000.0
 estimator:
   accel_noise_std_mps2: 0.3          # process noise, per sample at the nominal rate (covers model error)
   gyro_noise_std_radps: 0.01

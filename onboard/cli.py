@@ -69,7 +69,9 @@ def main(argv: list[str] | None = None) -> int:
     from onboard.node import OnboardNode
 
     try:
-        link = FlightControllerLink(args.port, args.fc_port, args.fc_host)
+        link = FlightControllerLink(args.port, args.fc_port, args.fc_host, max_accel_mps2=cfg.link.imu_max_accel_mps2,
+                                    max_rate_radps=cfg.link.imu_max_rate_radps,
+                                    max_rotor_radps=cfg.link.max_rotor_radps)
     except OSError as exc:
         return fail(f"cannot bind UDP port {args.port}: {exc}")
     session = P.open_session(args.zenoh_listen, args.zenoh_connect)

@@ -37,7 +37,12 @@ class ImuSample:
 
 
 class FlightControllerLink:
-    def __init__(self, local_port: int, fc_port: int, host: str = "127.0.0.1", offset_window: int = 500):
+    """``max_accel_mps2`` / ``max_rate_radps``: the IMU's measurement range; a sample beyond it, or a non-finite
+    one, or rotor speeds that are not finite or outside [0, ``max_rotor_radps``], are dropped and counted in
+    ``rejected_values`` (a corrupt frame with a valid CRC must not reach the estimator or the controller)."""
+
+    def __init__(self, local_port: int, fc_port: int, host: str = "127.0.0.1", offset_window: int = 500,
+                 max_accel_mps2: float = 160.0, max_rate_radps: float = 35.0, max_rotor_radps: float = 1.0e4):
         self.mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=mavlink.MAV_COMP_ID_ONBOARD_COMPUTER)
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -51,6 +56,8 @@ class FlightControllerLink:
         self.last_ack: tuple[int, int] | None = None
         self.imu_count = 0
         self.parse_errors = 0
+        self.rejected_values = 0
+        self.max_accel_mps2, self.max_rate_radps, self.max_rotor_radps = max_accel_mps2, max_rate_radps, max_rotor_radps
         self.heard_ns: int | None = None
         self._offsets: deque = deque(maxlen=offset_window)
         self._offset: int | None = None
@@ -82,9 +89,15 @@ class FlightControllerLink:
             for msg in msgs:
                 kind = msg.get_type()
                 if kind == "HIGHRES_IMU":
-                    out.append(self._imu(msg, now_ns))
+                    sample = self._imu(msg, now_ns)
+                    if sample is not None:
+                        out.append(sample)
                 elif kind == "ACTUATOR_OUTPUT_STATUS":
-                    self.rotors = np.asarray(msg.actuator[:4], dtype=float)
+                    rotors = np.asarray(msg.actuator[:4], dtype=float)
+                    if np.isfinite(rotors).all() and (rotors >= 0).all() and (rotors <= self.max_rotor_radps).all():
+                        self.rotors = rotors
+                    else:
+                        self.rejected_values += 1
                 elif kind == "EXTENDED_SYS_STATE":
                     self.on_ground = msg.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
                 elif kind == "HEARTBEAT":
@@ -97,16 +110,20 @@ class FlightControllerLink:
                 elif kind == "COMMAND_ACK":
                     self.last_ack = (msg.command, msg.result)
 
-    def _imu(self, msg, now_ns: int) -> ImuSample:
+    def _imu(self, msg, now_ns: int) -> ImuSample | None:
+        acc = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)
+        gyro = np.array([msg.xgyro, msg.ygyro, msg.zgyro], dtype=float)
+        if not (np.isfinite(acc).all() and np.isfinite(gyro).all() and np.abs(acc).max() <= self.max_accel_mps2
+                and np.abs(gyro).max() <= self.max_rate_radps):
+            self.rejected_values += 1
+            return None
         self.imu_count += 1
         fc_ns = int(msg.time_usec) * 1000
         offset = now_ns - fc_ns
         self._offsets.append(offset)
         if self._offset is None or offset < self._offset or self.imu_count % 100 == 0:
             self._offset = min(self._offsets)
-        acc = frd_to_flu(np.array([msg.xacc, msg.yacc, msg.zacc]))
-        gyro = frd_to_flu(np.array([msg.xgyro, msg.ygyro, msg.zgyro]))
-        return ImuSample(fc_ns + self._offset, acc, gyro, now_ns)
+        return ImuSample(fc_ns + self._offset, frd_to_flu(acc), frd_to_flu(gyro), now_ns)
 
     # ------------------------------------------------------------------------------------------ out
     def send_rotors(self, fractions: np.ndarray, now_ns: int) -> None:

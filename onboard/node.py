@@ -253,4 +253,5 @@ class OnboardNode:
             "rejected_messages": {k: dict(d.rejected) for k, d in self._decoders.items()},
             "references": {"accepted": self.sup.references_accepted, "refused": self.sup.references_refused},
             "mavlink_imu": self.link.imu_count,
+            "mavlink_rejected": {"parse_errors": self.link.parse_errors, "values": self.link.rejected_values},
         }

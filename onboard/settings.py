@@ -151,9 +151,23 @@ class SafetySettings:
 
 
 @dataclass(frozen=True)
+class LinkSettings:
+    """The MAVLink link to the flight controller: values beyond these are corrupt and dropped (counted)."""
+
+    imu_max_accel_mps2: float
+    imu_max_rate_radps: float
+    max_rotor_radps: float
+
+    def __post_init__(self):
+        for name in ("imu_max_accel_mps2", "imu_max_rate_radps", "max_rotor_radps"):
+            require(getattr(self, name) > 0, name, "must be positive")
+
+
+@dataclass(frozen=True)
 class OnboardConfig:
     vehicle: str
     loop: LoopSettings
+    link: LinkSettings
     estimator: EstimatorSettings
     controller: ControllerSettings
     safety: SafetySettings

@@ -228,6 +228,8 @@ class Emulator:
                 "pose_publish_delay_ms": _pct(self.pose_delay_ns),
                 "fault_rejected": dict(self._fault.rejected),
                 "commands": {d.spec.name: d.fc.commands_received for d in self.drones},
+                "commands_rejected": {d.spec.name: d.fc.rejected_commands for d in self.drones},
+                "mavlink_parse_errors": {d.spec.name: d.fc.parse_errors for d in self.drones},
                 "events": self.events[-1000:]}
 
 

@@ -27,7 +27,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard.protocol import SimEventKind
+from onboard.protocol import MAX_RATE_RADPS, SimEventKind
 from sim_hil.hil_config import FlightControllerSettings, ImuSettings, VehicleParams
 from sim_hil.quadrotor import Quadrotor, cross
 
@@ -66,6 +66,7 @@ class FlightControllerEmulator:
         self._next_landed = 0
         self._landed_sent: int | None = None
         self.commands_received = 0
+        self.rejected_commands = 0      # non-finite or out-of-range commands, refused
         self.parse_errors = 0
         self._alloc_inv = np.linalg.inv(vehicle.allocation)
         self._max_collective = 4 * vehicle.thrust_coeff * vehicle.omega_max_radps**2
@@ -98,9 +99,16 @@ class FlightControllerEmulator:
     def _handle(self, msg, now_ns: int) -> None:
         kind = msg.get_type()
         if kind == "COMMAND_LONG" and msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            if not (math.isfinite(msg.param1) and math.isfinite(msg.param2)):
+                self.rejected_commands += 1
+                self._send(self.mav.command_ack_encode(msg.command, mavlink.MAV_RESULT_DENIED))
+                return
             self._arm_disarm(msg, now_ns)
         elif kind == "SET_ACTUATOR_CONTROL_TARGET":
             self.commands_received += 1
+            if not np.isfinite(np.asarray(msg.controls[:4], dtype=float)).all():
+                self.rejected_commands += 1      # a corrupt setpoint is not a command (the watchdog still runs)
+                return
             if not self.armed:
                 return
             self.last_command_ns = now_ns
@@ -112,6 +120,10 @@ class FlightControllerEmulator:
                 self.on_event(self.name, SimEventKind.MOTORS_OFF, 0.0, "rotor setpoints zero", now_ns)
         elif kind == "SET_ATTITUDE_TARGET":
             self.commands_received += 1
+            rates = [msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate]
+            if not (np.isfinite([*rates, msg.thrust]).all() and np.abs(rates).max() <= MAX_RATE_RADPS):
+                self.rejected_commands += 1
+                return
             if not self.armed or not msg.type_mask & ATTITUDE_IGNORE:
                 return
             self.last_command_ns = now_ns
