@@ -75,6 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
     race.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
                       help="live: Zenoh endpoint of a running drone or router (repeat)")
     race.add_argument("--hil-config", default=None, help="hil/live settings (default configs/hil.yaml)")
+    race.add_argument("--zenoh-secure", default=None, metavar="DIR",
+                      help="hil/live: per-node Zenoh configs with credentials (python -m tools.zenoh_secure)")
     race.add_argument("--onboard-config", default=None, help="hil: onboard settings (default configs/onboard.yaml)")
     race.add_argument("--planner-config", default=None, help="planner settings file (default configs/planner.yaml)")
     race.add_argument("--world-config", default=None, help="world settings file (default configs/world.yaml)")

@@ -41,7 +41,7 @@ def race_hil(args, setup, out: Path, fail) -> int:
 
     setup = replace(setup, mode=ExecutionMode("async"))
     options = HilOptions(args.world, out, drones, tuple(args.zenoh_connect), args.hil_config, args.onboard_config,
-                         on_tick=tick)
+                         on_tick=tick, zenoh_secure_dir=getattr(args, "zenoh_secure", None))
     wall0 = time.monotonic()
     try:
         outcome = run_hil_race(setup, options)

@@ -79,6 +79,7 @@ class HilOptions:
     hil_config: str | None = None               # default configs/hil.yaml
     onboard_config: str | None = None           # default configs/onboard.yaml
     mocap_latency_s: float | None = None
+    zenoh_secure_dir: str | None = None         # per-node Zenoh configs with credentials (tools/zenoh_secure.py)
     on_tick: object = None                      # callable(t, referee, link) every second of race time
     timings: dict = field(default_factory=dict)
 
@@ -110,9 +111,10 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     timings = options.timings
     wall0 = time.monotonic()
     with ProcessGroup(out / "logs", settings.process_stop_timeout_s) as group:
-        mesh = Mesh(list(options.zenoh_connect))
+        mesh = Mesh(list(options.zenoh_connect),
+                    Path(options.zenoh_secure_dir).expanduser() if options.zenoh_secure_dir else None)
         listen, connect = mesh.next()
-        session = P.open_session(listen, connect)
+        session = P.open_session(listen, connect, mesh.config("groundstation"))
         link = DroneLink(session, drones)
         referee = None
         ref_session = None
@@ -132,7 +134,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
                           settings.startup_timeout_s, "the planners to be ready")
             group.check_alive()
             listen_r, connect_r = mesh.next()
-            ref_session = P.open_session(listen_r, connect_r)
+            ref_session = P.open_session(listen_r, connect_r, mesh.config("groundstation"))
             referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress)
             cpu0 = {c.name: c.cpu_seconds() for c in group.children}
             own0 = time.process_time()   # this process: the referee node's thread and the drone link
@@ -191,7 +193,7 @@ def _start_planners(group: ProcessGroup, mesh: Mesh, setup: RaceSetup, drones: l
         args = ["--planner", planner, "--drones", *drones, "--index", str(i), "--track", setup.track,
                 "--speed", setup.speed, "--progress", *[str(float(s)) for s in progress],
                 "--metrics", str(out / f"planner-{drones[i]}-metrics.json"), "--nice", str(nice),
-                *Mesh.args(listen, connect)]
+                *Mesh.args(listen, connect), *mesh.config_args(f"planner-{drones[i]}")]
         if setup.laps is not None:
             args += ["--laps", str(setup.laps)]
         if setup.planner_config is not None:

@@ -26,9 +26,25 @@ class DronePlacement:
 
 @dataclass
 class Mesh:
-    """Zenoh endpoints handed out so far; ``next()`` gives a new node its listen and connect lists."""
+    """Zenoh endpoints handed out so far; ``next()`` gives a new node its listen and connect lists.
+    ``secure_dir``: a folder of per-node configs with credentials (``tools/zenoh_secure.py``); ``config(name)``
+    is the file node ``name`` opens its session with (None: the stack's default peer config)."""
 
     endpoints: list[str] = field(default_factory=list)
+    secure_dir: Path | None = None
+
+    def config(self, name: str) -> Path | None:
+        if self.secure_dir is None:
+            return None
+        path = Path(self.secure_dir) / f"{name}.json5"
+        if not path.is_file():
+            raise FileNotFoundError(f"no Zenoh config for node {name!r} in {self.secure_dir} "
+                                    f"(python -m tools.zenoh_secure --out {self.secure_dir} --drones ...)")
+        return path
+
+    def config_args(self, name: str) -> list[str]:
+        path = self.config(name)
+        return [] if path is None else ["--zenoh-config", str(path)]
 
     def next(self) -> tuple[list[str], list[str]]:
         (port,) = free_ports(1)
@@ -54,7 +70,7 @@ def start_emulator(group: ProcessGroup, mesh: Mesh, drones: list[DronePlacement]
     ports = free_ports(2 * len(drones), socket.SOCK_DGRAM)
     mav = {d.name: (ports[2 * i], ports[2 * i + 1]) for i, d in enumerate(drones)}
     listen, connect = mesh.next()
-    args = ["run", "--seed", str(seed), *Mesh.args(listen, connect)]
+    args = ["run", "--seed", str(seed), *Mesh.args(listen, connect), *mesh.config_args("emulator")]
     for d in drones:
         fc, comp = mav[d.name]
         args += ["--drone", f"{d.name}:{d.pad[0]},{d.pad[1]},{d.pad[2]},{d.yaw}:{fc}:{comp}"]
@@ -72,7 +88,7 @@ def start_onboard(group: ProcessGroup, mesh: Mesh, drone: str, fc_port: int, com
                   config: str | Path | None = None, metrics_dir: Path | None = None):
     listen, connect = mesh.next()
     args = ["run", "--drone", drone, "--fc-port", str(fc_port), "--port", str(companion_port),
-            *Mesh.args(listen, connect)]
+            *Mesh.args(listen, connect), *mesh.config_args(drone)]
     if config is not None:
         args += ["--config", str(config)]
     if metrics_dir is not None:

@@ -37,6 +37,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--progress", nargs="+", type=float, required=True, help="start progress per player, m")
     parser.add_argument("--zenoh-listen", action="append", default=[])
     parser.add_argument("--zenoh-connect", action="append", default=[])
+    parser.add_argument("--zenoh-config", default=None, help="Zenoh config file (default configs/zenoh/peer.json5)")
     parser.add_argument("--metrics", default=None)
     parser.add_argument("--nice", type=int, default=0, help="scheduling niceness increment (negative: higher "
                         "priority; needs the privilege, else ignored with a warning)")
@@ -184,7 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if not 0 <= args.index < len(args.drones) or len(args.progress) != len(args.drones):
         print("planner_node: error: --index must name one of --drones, one --progress per drone", file=sys.stderr)
         return 2
-    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    session = P.open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
     try:
         node = PlannerNode(args, session)
     except (KeyError, ValueError, FileNotFoundError) as exc:

@@ -25,6 +25,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--fc-host", default="127.0.0.1", help="flight controller address")
     run.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     run.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--zenoh-config", default=None, metavar="PATH",
+                     help="Zenoh config file (default configs/zenoh/peer.json5; tools/zenoh_secure.py writes "
+                          "authenticated ones)")
     run.add_argument("--metrics", default=None, help="write loop and latency metrics (JSON) here on exit")
     return parser
 
@@ -74,7 +77,11 @@ def main(argv: list[str] | None = None) -> int:
                                     max_rotor_radps=cfg.link.max_rotor_radps)
     except OSError as exc:
         return fail(f"cannot bind UDP port {args.port}: {exc}")
-    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    try:
+        session = P.open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
+    except Exception as exc:  # zenoh raises its own error type for a bad config file
+        link.close()
+        return fail(f"Zenoh session: {exc}")
     node = OnboardNode(args.drone, cfg, vehicle, link, session)
     warning = warning or set_realtime(loop_priority)
     if warning:

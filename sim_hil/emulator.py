@@ -252,6 +252,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--vehicle", default=None, help="vehicle file or name (default: the config's)")
     run.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT")
     run.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT")
+    run.add_argument("--zenoh-config", default=None, metavar="PATH",
+                     help="Zenoh config file (default configs/zenoh/peer.json5; tools/zenoh_secure.py writes "
+                          "authenticated ones)")
     run.add_argument("--seed", type=int, default=0)
     run.add_argument("--mocap-latency", type=float, default=None, help="override the mocap latency, s")
     run.add_argument("--metrics", default=None, help="write loop metrics (JSON) here on exit")
@@ -276,7 +279,10 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh threads inherit the creating thread's scheduling: create them (session, subscribers) at
     # zenoh_thread_priority, then run the loop at scheduling_priority.
     warning = set_realtime(cfg.zenoh_thread_priority or cfg.scheduling_priority)
-    session = P.open_session(args.zenoh_listen, args.zenoh_connect)
+    try:
+        session = P.open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
+    except Exception as exc:  # zenoh raises its own error type for a bad config file
+        return fail(f"Zenoh session: {exc}")
     try:
         emulator = Emulator(cfg, vehicle, specs, session, args.seed)
     except OSError as exc:

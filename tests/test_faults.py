@@ -1,0 +1,209 @@
+"""Fault injection and bad input on the real HIL stack (issue 8): real processes (emulator, onboard, groundstation,
+planners) on loopback, real Zenoh and MAVLink. The truth they are judged by is the emulator's; every process a
+test starts is stopped by PID and waited for (the ``hil`` context of tests/test_hil.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from groundstation.hil_link import DroneLink
+from groundstation.hil_world import DronePlacement, Mesh, start_hil
+from groundstation.processes import ProcessGroup
+from onboard import protocol as P
+from onboard.settings import load_onboard_config
+from tests.test_hil import _default_sigint, _events, _land_softly, _pids_mentioning, _take_off, hil
+
+pytestmark = pytest.mark.slow
+CFG = load_onboard_config()
+
+
+def _malformed(rng: np.random.Generator, cls, valid: bytes, n: int) -> list[bytes]:
+    """``n`` payloads that ``cls``'s decoder must reject: random bytes, truncations and extensions of a valid
+    message, wrong version/type, NaN and out-of-range floats (each checked to be rejected by a local decoder)."""
+    out: list[bytes] = []
+    check = P.Decoder(cls)
+    while len(out) < n:
+        kind = int(rng.integers(6))
+        b = bytearray(valid)
+        if kind == 0:
+            b = bytearray(rng.bytes(int(rng.integers(0, 600))))
+        elif kind == 1:
+            b = b[: int(rng.integers(0, len(b)))]
+        elif kind == 2:
+            b += rng.bytes(int(rng.integers(1, 40)))
+        elif kind == 3:
+            b[0] = int(rng.integers(2, 256))                  # another protocol version
+        elif kind == 4:
+            b[1] = int(rng.choice([t for t in range(256) if t != b[1]]))
+        else:
+            k = int(rng.integers(0, (len(b) - P.HEADER.size) // 4))
+            off = P.HEADER.size + 4 * k
+            b[off:off + 4] = np.array([rng.choice([np.nan, np.inf, -np.inf, 3e38, -1e7])], "<f4").tobytes()
+        if check(bytes(b)) is None:
+            out.append(bytes(b))
+    return out
+
+
+def test_malformed_flood_on_every_key_while_hovering(tmp_path):
+    """10 000 malformed payloads on each key the drone, the emulator and the groundstation subscribe to, while
+    the drone hovers: nothing crashes, the drone keeps hovering within 5 cm, every payload is rejected and
+    counted by its receiver."""
+    n = 10_000
+    rng = np.random.default_rng(8)
+    q = np.array([1.0, 0.0, 0.0, 0.0])
+    z3 = np.zeros(3)
+    valid = {
+        P.mocap_pose_key("d0"): (P.MocapPose, P.MocapPose(1, z3, q).encode()),
+        P.reference_key("d0"): (P.Reference, P.Reference(1, 0.1, np.zeros((3, 3)), np.zeros((3, 3)),
+                                                         np.zeros((3, 3)), np.zeros((2, 3))).encode()),
+        P.command_key("d0"): (P.Command, P.Command(P.CommandKind.LAND, 1).encode()),
+        P.sim_fault_key("d0"): (P.SimFault, P.SimFault(1, P.FaultKind.MOCAP_OUTAGE, 0.1).encode()),
+        P.state_key("d0"): (P.StateEstimate, P.StateEstimate(1, z3, z3, z3, q, z3, 0.0, P.FlightMode.OFF,
+                                                             P.StateFlag(0)).encode()),
+        P.sim_truth_key("d0"): (P.SimTruth, P.SimTruth(1, z3, z3, q, z3, np.zeros(4), P.TruthFlag(0)).encode()),
+        P.sim_event_key("d0"): (P.SimEvent, P.SimEvent(1, P.SimEventKind.ARMED, 0.0, "x").encode()),
+    }
+    payloads = {key: _malformed(rng, cls, buf, n) for key, (cls, buf) in valid.items()}
+    with hil(tmp_path) as (link, group, session):
+        _take_off(link, "d0", 1.0)
+        time.sleep(1.0)
+        pubs = {key: P.reliable_publisher(session, key) for key in payloads}
+        k0 = len(link.truth_log["d0"])
+        t0 = time.monotonic()
+        for i in range(n):
+            for key, pub in pubs.items():
+                pub.put(payloads[key][i])
+            if i % 200 == 199:
+                time.sleep(0.005)              # ~50 000 messages/s in all: a flood, not a stall of the machine
+        flood_s = time.monotonic() - t0
+        time.sleep(1.0)
+        p = np.array([m.p for m in link.truth_log["d0"][k0:]])
+        err = np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1)
+        print(f"{n * len(pubs)} malformed messages in {flood_s:.1f} s; hover error max {err.max() * 100:.1f} cm")
+        assert link.state["d0"].mode is P.FlightMode.HOVER and err.max() < 0.05
+        # the groundstation's own decoders (state, truth, event) rejected and counted every one
+        for name in ("state", "truth", "event"):
+            assert link._decoders[name].rejected_total == n, name
+        assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
+        _land_softly(link, "d0")
+        for child in list(group.children):
+            group.stop(child)                  # metrics are written on exit
+    onboard = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())["rejected_messages"]
+    emulator = json.loads((tmp_path / "emulator-metrics.json").read_text())
+    assert {k: sum(v.values()) for k, v in onboard.items()} == {"pose": n, "reference": n, "command": n}
+    assert sum(emulator["fault_rejected"].values()) == n
+    assert not _events(link, "d0", P.SimEventKind.CRASH)
+
+
+def test_mocap_jumps_are_rejected_and_the_drone_lands_without_them(tmp_path):
+    """A mocap that starts reporting the body 1 m off: the EKF gates those poses (never flies to them); with no
+    acceptable pose the estimate goes stale and the drone lands on inertial data, softly."""
+    with hil(tmp_path) as (link, _group, session):
+        _take_off(link, "d0", 1.2)
+        time.sleep(0.5)
+        # the real mocap goes silent and a faulty one reports the drone 1 m to the side, at 100 Hz
+        link.inject_fault("d0", P.FaultKind.MOCAP_OUTAGE, 6.0)
+        pub = P.fast_publisher(session, P.mocap_pose_key("d0"))
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline:
+            truth = link.truth["d0"]
+            pub.put(P.MocapPose(time.monotonic_ns(), truth.p + np.array([1.0, 0.0, 0.0]), truth.q).encode())
+            time.sleep(0.01)
+        assert link.state["d0"].mode is P.FlightMode.LAND
+        assert link.state["d0"].has(P.StateFlag.ESTIMATE_STALE) or link.state["d0"].has(P.StateFlag.DIVERGED)
+        assert abs(link.truth["d0"].p[0]) < 0.1, "it must not chase the jumped poses"
+        _land_softly(link, "d0")
+
+
+def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
+    """``groundstation race --world live`` flies a drone that the test started (as if it were real: it does
+    not die with the groundstation); SIGKILL the groundstation mid-race (a time trial, so that no collision
+    can end the race first). The drone's last reference runs out, it hovers at the reference's end within
+    0.2 s of it expiring, then lands softly; nothing crashes; the planner dies with the groundstation."""
+    group = ProcessGroup(tmp_path / "drones", stop_timeout_s=3.0)
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    drones = ("d0",)
+    pads = [DronePlacement("d0", (-0.71, -0.86, 0.0))]
+    link = None
+    last_ref: dict[str, P.Reference] = {}
+    dec = P.Decoder(P.Reference)
+    subs = []
+    gs = None
+    try:
+        start_hil(group, mesh, pads, 0, metrics_dir=tmp_path)
+        link = DroneLink(session, list(drones))
+        link.wait_alive(list(drones), 60)
+        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "fresh estimates")
+
+        def keep(drone):
+            def cb(sample):
+                msg = dec(sample.payload.to_bytes())
+                if msg is not None:
+                    last_ref[drone] = msg
+            return cb
+
+        subs = [session.declare_subscriber(P.reference_key(d), keep(d)) for d in drones]
+        args = [sys.executable, "-m", "groundstation.cli", "race", "--world", "live", "--players", "mpc_cvel",
+                "--laps", "3", "--drones", *drones, "--out", str(tmp_path / "race"), "--quiet"]
+        for e in mesh.endpoints:
+            args += ["--zenoh-connect", e]
+        gs = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                              start_new_session=True, preexec_fn=_default_sigint)
+        # racing: the planner's references arrive (the transfer to the start is a TRACKING of the onboard's own)
+        link.wait_for(lambda: all(d in last_ref for d in drones), 90, "the planner's references")
+        time.sleep(1.0)
+        os.killpg(gs.pid, signal.SIGKILL)
+        gs.wait()
+        killed_ns = time.monotonic_ns()
+        ends = {}
+        for d in drones:
+            try:
+                link.wait_for(lambda d=d: link.state[d].has(P.StateFlag.REFERENCE_LOST), 5,
+                              f"{d} to lose its reference")
+            except TimeoutError as exc:
+                st = link.state[d]
+                raise AssertionError(f"{exc}: mode {st.mode.name} flags {st.flags!r}; still running: "
+                                     f"{_pids_mentioning(str(tmp_path / 'race'))}; last reference ends "
+                                     f"{(last_ref[d].t_end_ns - time.monotonic_ns()) * 1e-9:.2f} s from now; "
+                                     f"{gs.stderr.read()[-2000:]}") from None
+            ends[d] = last_ref[d].t_end_ns
+        # the state history: the first state that says HOVER + REFERENCE_LOST after the last reference's end
+        hover_at = {}
+        deadline = time.monotonic() + 5
+        while len(hover_at) < len(drones) and time.monotonic() < deadline:
+            for d in drones:
+                st = link.state[d]
+                if d not in hover_at and st.mode is P.FlightMode.HOVER and st.has(P.StateFlag.REFERENCE_LOST):
+                    hover_at[d] = st.stamp_ns
+            time.sleep(0.002)
+        for d in drones:
+            lag = (hover_at[d] - ends[d]) * 1e-9
+            print(f"{d}: reference ended {(ends[d] - killed_ns) * 1e-9:+.2f} s after the kill; hovering {lag:.3f} s "
+                  f"after its end")
+            assert lag <= 0.2 + 1.0 / CFG.loop.state_rate_hz
+            assert np.linalg.norm(link.truth[d].p - last_ref[d].p[-1]) < 0.3        # at the reference's end
+        for d in drones:
+            _land_softly(link, d)
+    finally:
+        for s in subs:
+            s.undeclare()
+        if gs is not None and gs.poll() is None:
+            os.killpg(gs.pid, signal.SIGKILL)
+            gs.wait()
+        if link is not None:
+            link.close()
+        group.stop_all()
+        session.close()
+    time.sleep(0.5)                                     # the planners' parent-death signal
+    assert not _pids_mentioning(str(tmp_path)), "a process of this test is still running"
+    assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]
