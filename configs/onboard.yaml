@@ -27,6 +27,8 @@ estimator:
   divergence_rejections: 20          # this many rejected poses in a row: diverged
   max_position_std_m: 0.5            # position std beyond this: diverged
   accel_filter_hz: 15.0              # low-pass of the published acceleration
+  no_imu_accel_std_mps2: 3.0        # without IMU samples (FC link lost): the unknown acceleration, per sample at the nominal rate
+  no_imu_rate_std_radps: 1.0        # and the unknown body rate
 controller:
   kp: [10.0, 10.0, 12.0]             # position gain, 1/s^2
   kv: [5.5, 5.5, 6.0]                # velocity gain, 1/s
@@ -51,3 +53,5 @@ safety:
   landed_confirm_s: 0.3              # on the ground this long -> disarm
   reference_max_age_s: 0.5           # a reference that starts further in the past is rejected
   idle_command: 0.08                 # armed on the ground: rotor command (fraction of omega_max)
+  fc_link_timeout_s: 0.15            # nothing from the flight controller this long (75 IMU periods) while airborne -> land (the emulator on a loaded 2-core machine stalls up to ~50 ms)
+  fc_link_lost_land_speed_mps: 0.2  # the descent then (thrust and rates through the FC's rate loop, velocity from mocap alone)

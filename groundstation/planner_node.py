@@ -115,6 +115,7 @@ class PlannerNode:
 
         P = self.P
         last_obs_ns = 0
+        racing = False
         while not self.stop.is_set():
             with self._lock:
                 roles = self.roles
@@ -122,6 +123,9 @@ class PlannerNode:
             if roles is None or roles.state is not P.RaceState.RUNNING or any(s is None for s in states):
                 time.sleep(0.002)
                 continue
+            if not racing:
+                racing = True
+                print(f"planner_node: {self.ego} racing", file=sys.stderr, flush=True)
             ego = states[self.index]
             if ego.stamp_ns <= last_obs_ns:
                 time.sleep(0.001)

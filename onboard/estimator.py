@@ -158,10 +158,11 @@ class Estimator:
         self.t_ns: int | None = None
         self.history: deque = deque()
         self.last_imu: tuple[np.ndarray, np.ndarray] | None = None
+        self.last_imu_ns: int | None = None
         self.last_pose_ns: int | None = None        # capture time of the last fused pose
         self.rejections_in_row = 0
         self.diverged = False
-        self.counts = {"imu": 0, "poses": 0, "fused": 0, "fused_late": 0, "gated": 0, "too_old": 0}
+        self.counts = {"imu": 0, "poses": 0, "fused": 0, "fused_late": 0, "gated": 0, "too_old": 0, "no_imu": 0}
         self._acc_world = np.zeros(3)
         self.acc_filtered = np.zeros(3)
 
@@ -174,6 +175,7 @@ class Estimator:
         """An IMU sample taken at ``t_ns``: specific force m/s^2 and rate rad/s, body FLU."""
         self.counts["imu"] += 1
         self.last_imu = (acc, gyro)
+        self.last_imu_ns = t_ns
         if not self.initialized or t_ns <= self.t_ns:
             return
         dt = min((t_ns - self.t_ns) * 1e-9, self.max_dt)
@@ -197,7 +199,16 @@ class Estimator:
         t = pose.stamp_ns
         if t >= self.t_ns:
             if self.last_imu is not None and t > self.t_ns:
-                self._predict(*self.last_imu, min((t - self.t_ns) * 1e-9, self.max_dt))
+                imu = self.last_imu
+                if self.last_imu_ns is not None and (t - self.last_imu_ns) * 1e-9 > self.max_dt:
+                    # the IMU stopped (flight-controller link lost): no held sample, constant velocity and
+                    # attitude (the specific force that cancels gravity, the gyro's bias)
+                    x = self.ekf.x
+                    imu = (quat_to_rot(x[6:10]).T @ -GRAVITY + x[10:13], x[13:16].copy())
+                    self.counts["no_imu"] += 1
+                    self._predict(*imu, min((t - self.t_ns) * 1e-9, self.max_dt), blind=True)
+                else:
+                    self._predict(*imu, min((t - self.t_ns) * 1e-9, self.max_dt))
                 self.t_ns = t
             ok = self._update(pose)
             if ok:
@@ -252,7 +263,8 @@ class Estimator:
         self.history.clear()
         self.acc_filtered = np.zeros(3)
 
-    def _predict(self, acc: np.ndarray, gyro: np.ndarray, dt: float) -> None:
+    def _predict(self, acc: np.ndarray, gyro: np.ndarray, dt: float, blind: bool = False) -> None:
+        """``blind``: no IMU sample (acceleration and rate unknown): the process noise of the no-IMU model."""
         if dt <= 0:
             return
         s, x = self.s, self.ekf.x
@@ -263,10 +275,11 @@ class Estimator:
         diag = q.reshape(-1)[:: NX + 1]          # a view of the diagonal (cheaper than np.eye blocks)
         # The configured noise stds are per sample at the nominal rate: variances scale with dt / nominal dt.
         scale = dt / self.nominal_dt
-        va = s.accel_noise_std_mps2**2 * scale
+        va = (s.no_imu_accel_std_mps2 if blind else s.accel_noise_std_mps2)**2 * scale
+        vg = (s.no_imu_rate_std_radps if blind else s.gyro_noise_std_radps)**2 * scale
         diag[0:3] = 0.25 * va * dt**4
         diag[3:6] = va * dt * dt
-        q[6:10, 6:10] = (0.25 * dt * dt * s.gyro_noise_std_radps**2 * scale) * (ql @ ql.T)
+        q[6:10, 6:10] = (0.25 * dt * dt * vg) * (ql @ ql.T)
         diag[10:13] = s.accel_bias_walk_mps2_sqrts**2 * dt
         diag[13:16] = s.gyro_bias_walk_radps_sqrts**2 * dt
         self.ekf.Q = q

@@ -26,6 +26,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from onboard.rotations import frd_to_flu
 
 FORCE_DISARM_MAGIC = 21196
+ATTITUDE_IGNORE = 128        # SET_ATTITUDE_TARGET type_mask: body rates and thrust only
 
 
 @dataclass
@@ -129,6 +130,14 @@ class FlightControllerLink:
     def send_rotors(self, fractions: np.ndarray, now_ns: int) -> None:
         controls = [float(x) for x in np.clip(fractions, 0.0, 1.0)] + [0.0] * 4
         self._send(self.mav.set_actuator_control_target_encode(now_ns // 1000, 0, 1, 1, controls))
+
+    def send_rates(self, rates_flu: np.ndarray, thrust_fraction: float, now_ns: int) -> None:
+        """Collective thrust (fraction of the maximum) and body rates (rad/s, FLU): the flight controller's own
+        rate loop flies them (used when its IMU no longer reaches us)."""
+        r = np.asarray(rates_flu, dtype=float) * np.array([1.0, -1.0, -1.0])          # FLU -> FRD
+        self._send(self.mav.set_attitude_target_encode(now_ns // 1_000_000 & 0xFFFFFFFF, 1, 1, ATTITUDE_IGNORE,
+                                                       [1.0, 0.0, 0.0, 0.0], float(r[0]), float(r[1]), float(r[2]),
+                                                       float(min(max(thrust_fraction, 0.0), 1.0))))
 
     def arm(self) -> None:
         self._send(self.mav.command_long_encode(1, 1, mavlink.MAV_CMD_COMPONENT_ARM_DISARM, 0, 1, 0, 0, 0, 0, 0, 0))

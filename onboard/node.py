@@ -80,6 +80,7 @@ class OnboardNode:
         self.pose_wake_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.kill_arrivals_ns: list[int] = []
         self.controls = 0
+        self._max_thrust = 4 * vehicle.thrust_max_n
         self.estimator_resets = 0
 
     def _callback(self, kind: str):
@@ -117,7 +118,7 @@ class OnboardNode:
             for sample in imu:
                 self.est.add_imu(sample.t_ns, sample.acc, sample.gyro)
                 self.ctrl.on_imu(sample.gyro - self.est.gyro_bias, self.link.rotors)
-            self.sup.on_flight_controller(self.link.on_ground, self.link.crashed, now)
+            self.sup.on_flight_controller(self.link.on_ground, self.link.crashed, now, self.link.heard_ns)
             if imu:
                 if self._last_imu_control_ns is not None:
                     self.periods_ns.append(now - self._last_imu_control_ns)
@@ -198,7 +199,12 @@ class OnboardNode:
             return time.monotonic_ns()
         rotors = self.ctrl.command(self.est.p, self.est.v, self.est.q, sp.p, sp.v, sp.a, sp.j, sp.yaw, dt,
                                    sp.position_feedback)
-        self.link.send_rotors(rotors / self.vehicle.omega_max_radps, now)
+        if self.sup.flags & P.StateFlag.FC_LINK_LOST:
+            # no gyro or rotor speeds from the flight controller: INDI is blind; let its rate loop fly the
+            # geometric controller's thrust and body rates (attitude from the mocap-updated estimate)
+            self.link.send_rates(np.asarray(self.ctrl.last["w_des"]), self.ctrl.last["thrust"] / self._max_thrust, now)
+        else:
+            self.link.send_rotors(rotors / self.vehicle.omega_max_radps, now)
         self.controls += 1
         return time.monotonic_ns()
 
@@ -241,6 +247,7 @@ class OnboardNode:
             "loop_rate_hz": round(1e9 / float(np.mean(periods)), 2) if periods.size else None,
             "period_ms": _pct(periods),
             "period_jitter_ms": _pct(np.abs(periods - nominal)),
+            "overruns": int(np.sum(periods > 2 * nominal)),     # control periods longer than two nominal ones
             "compute_ms": _pct(self.compute_ns),
             "mocap_to_command_ms": _pct(self.pose_age_ns),
             "mocap_arrival_to_command_ms": _pct(self.pose_arrival_ns),

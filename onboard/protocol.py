@@ -218,6 +218,7 @@ class StateFlag(enum.IntFlag):
     KILLED = 32             # kill command received: motors off
     AIRBORNE = 64
     CRASHED = 128           # the flight controller reported a crash
+    FC_LINK_LOST = 256      # airborne and nothing heard from the flight controller for fc_link_timeout_s
 
 
 class CommandResult(enum.IntEnum):
@@ -587,6 +588,8 @@ class SimEvent:
 
 class FaultKind(enum.IntEnum):
     MOCAP_OUTAGE = 1        # the mocap loses this body for duration_s
+    MAVLINK_DOWNLINK = 2    # the flight controller's messages to the companion are lost for duration_s
+    MAVLINK_UPLINK = 3      # the companion's messages to the flight controller are lost for duration_s
 
 
 @dataclass(frozen=True)

@@ -88,9 +88,12 @@ class EstimatorSettings:
     divergence_rejections: int
     max_position_std_m: float
     accel_filter_hz: float
+    no_imu_accel_std_mps2: float
+    no_imu_rate_std_radps: float
 
     def __post_init__(self):
-        for name in ("accel_noise_std_mps2", "gyro_noise_std_radps", "mocap_position_std_m", "mocap_attitude_std",
+        for name in ("no_imu_accel_std_mps2", "no_imu_rate_std_radps", "accel_noise_std_mps2",
+                     "gyro_noise_std_radps", "mocap_position_std_m", "mocap_attitude_std",
                      "history_s", "pose_timeout_s", "arm_freshness_s", "gate_sigma", "max_position_std_m",
                      "accel_filter_hz", "initial_velocity_std_mps"):
             require(getattr(self, name) > 0, name, "must be positive")
@@ -136,6 +139,8 @@ class SafetySettings:
     landed_confirm_s: float
     reference_max_age_s: float
     idle_command: float
+    fc_link_timeout_s: float
+    fc_link_lost_land_speed_mps: float
 
     def __post_init__(self):
         require(all(a < b for a, b in zip(self.geofence_min_m, self.geofence_max_m, strict=True)),
@@ -148,6 +153,8 @@ class SafetySettings:
         require(self.landed_confirm_s >= 0, "landed_confirm_s", "must be >= 0")
         require(self.reference_max_age_s > 0, "reference_max_age_s", "must be positive")
         require(0 <= self.idle_command < 0.5, "idle_command", "must be in [0, 0.5)")
+        require(self.fc_link_timeout_s > 0, "fc_link_timeout_s", "must be positive")
+        require(0 < self.fc_link_lost_land_speed_mps < 1.0, "fc_link_lost_land_speed_mps", "must be in (0, 1) m/s")
 
 
 @dataclass(frozen=True)

@@ -12,6 +12,9 @@ control step into a :class:`Setpoint`. Its rules:
 * a stale estimate (no pose for ``pose_timeout_s``) or a diverged one while airborne -> land on inertial data
   only: no position feedback, descend at ``land_speed_mps`` on the estimated velocity; never fly on it;
 * kill -> motors off at once (a forced disarm), whatever the mode;
+* nothing heard from the flight controller for ``fc_link_timeout_s`` while airborne (its IMU and state are
+  lost) -> ``FC_LINK_LOST``, land on the mocap estimate (commands still go out, paced by the poses); no arming
+  without the link;
 * landed (the flight controller says on ground for ``landed_confirm_s``) in LAND -> disarm -> OFF.
 
 Pure logic: time and every input are arguments, so it is tested without processes.
@@ -29,7 +32,8 @@ from onboard.protocol import Command, CommandKind, CommandResult, FlightMode, Re
 from onboard.settings import SafetySettings
 
 AIRBORNE_MODES = (FlightMode.TAKEOFF, FlightMode.HOVER, FlightMode.TRACKING, FlightMode.LAND)
-LATCHED = StateFlag.GEOFENCE | StateFlag.DIVERGED | StateFlag.ESTIMATE_STALE | StateFlag.KILLED
+LATCHED = (StateFlag.GEOFENCE | StateFlag.DIVERGED | StateFlag.ESTIMATE_STALE | StateFlag.KILLED
+           | StateFlag.FC_LINK_LOST)
 
 
 class Action(enum.Enum):
@@ -81,6 +85,7 @@ class Supervisor:
         self.crashed = False
         self._ground_since: int | None = None
         self._inertial = False
+        self.fc_heard_ns: int | None = None
         self.last_command_seq = 0
         self.last_command_result = CommandResult.NONE
         self.references_accepted = 0
@@ -106,6 +111,8 @@ class Supervisor:
                 return CommandResult.REJECTED_MODE, []
             if not est.arm_fresh or est.diverged:
                 return CommandResult.REJECTED_NO_ESTIMATE, []
+            if not self._fc_alive(now):
+                return CommandResult.REJECTED_MODE, []
             self.mode = FlightMode.ARMED
             self.flags = StateFlag(0)
             self._inertial = False
@@ -168,7 +175,10 @@ class Supervisor:
         self.land_at_ns = None
         return True
 
-    def on_flight_controller(self, on_ground: bool, crashed: bool, now: int) -> None:
+    def on_flight_controller(self, on_ground: bool, crashed: bool, now: int, heard_ns: int | None = None) -> None:
+        """The flight controller's latest landed/crash state; ``heard_ns``: when it was last heard from."""
+        if heard_ns is not None:
+            self.fc_heard_ns = heard_ns
         if on_ground and not self.on_ground:
             self._ground_since = now
         self.on_ground = on_ground
@@ -191,6 +201,10 @@ class Supervisor:
             elif self._inertial and est.fresh and not est.diverged:
                 self._inertial = False          # poses are back: land on the full estimate from here
                 self._start_land(now, est)
+            elif not self._fc_alive(now) and not self.flags & StateFlag.FC_LINK_LOST:
+                self.flags |= StateFlag.FC_LINK_LOST
+                if self.mode is not FlightMode.LAND:
+                    self._start_land(now, est)
             elif est.fresh and not self.inside(est.p) and not self.flags & StateFlag.GEOFENCE:
                 self.flags |= StateFlag.GEOFENCE
                 if self.mode is not FlightMode.LAND:
@@ -227,6 +241,10 @@ class Supervisor:
         return Setpoint(motors, p, v, a, j, ref.yaw, position_feedback=not self._inertial)
 
     # ------------------------------------------------------------------------------------------ helpers
+    def _fc_alive(self, now: int) -> bool:
+        """Heard from the flight controller within ``fc_link_timeout_s`` (or never told: no link supervision)."""
+        return self.fc_heard_ns is None or (now - self.fc_heard_ns) * 1e-9 <= self.s.fc_link_timeout_s
+
     def inside(self, p: np.ndarray, margin: float = 0.0) -> bool:
         return bool(np.all(p >= self.lo + margin) and np.all(p <= self.hi - margin))
 
@@ -241,7 +259,8 @@ class Supervisor:
     def _start_land(self, now: int, est: EstimateView) -> None:
         yaw = self.reference.yaw if self.reference is not None else 0.0
         start = est.p if not self._inertial else (self.reference.p[-1] if self.reference is not None else est.p)
-        self.reference = trajectories.descent(now, start, self.s.land_speed_mps, start[2] - 10.0, yaw)
+        speed = self.s.fc_link_lost_land_speed_mps if self.flags & StateFlag.FC_LINK_LOST else self.s.land_speed_mps
+        self.reference = trajectories.descent(now, start, speed, start[2] - 10.0, yaw)
         self.external = False
         self.mode = FlightMode.LAND
         self.land_at_ns = None

@@ -110,8 +110,15 @@ class Emulator:
     def _fault_callback(self, drone: _Drone):
         def callback(sample) -> None:
             msg = self._fault(sample.payload.to_bytes())
-            if msg is not None and msg.kind is P.FaultKind.MOCAP_OUTAGE:
-                drone.outage_until_ns = time.monotonic_ns() + int(msg.duration_s * 1e9)
+            if msg is None:
+                return
+            until = time.monotonic_ns() + int(msg.duration_s * 1e9)
+            if msg.kind is P.FaultKind.MOCAP_OUTAGE:
+                drone.outage_until_ns = until
+            elif msg.kind is P.FaultKind.MAVLINK_DOWNLINK:
+                drone.fc.downlink_lost_until_ns = until
+            elif msg.kind is P.FaultKind.MAVLINK_UPLINK:
+                drone.fc.uplink_lost_until_ns = until
         return callback
 
     def _event(self, name: str, kind: P.SimEventKind, value: float, detail: str, stamp_ns: int) -> None:

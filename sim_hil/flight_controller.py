@@ -20,6 +20,7 @@ import math
 import os
 import socket
 import struct
+import time
 from collections.abc import Callable
 
 import numpy as np
@@ -67,6 +68,8 @@ class FlightControllerEmulator:
         self._landed_sent: int | None = None
         self.commands_received = 0
         self.rejected_commands = 0      # non-finite or out-of-range commands, refused
+        self.downlink_lost_until_ns = 0  # fault injection: FC -> companion datagrams dropped until then
+        self.uplink_lost_until_ns = 0    # companion -> FC datagrams dropped until then
         self.parse_errors = 0
         self._alloc_inv = np.linalg.inv(vehicle.allocation)
         self._max_collective = 4 * vehicle.thrust_coeff * vehicle.omega_max_radps**2
@@ -85,6 +88,8 @@ class FlightControllerEmulator:
             except (BlockingIOError, InterruptedError):
                 return
             except ConnectionRefusedError:
+                continue
+            if now_ns < self.uplink_lost_until_ns:
                 continue
             try:
                 # One MAVLink frame per datagram (as both ends send): decode it whole, CRC checked by
@@ -211,6 +216,8 @@ class FlightControllerEmulator:
                                                0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0b111111))
 
     def _send(self, msg) -> None:
+        if self.downlink_lost_until_ns and time.monotonic_ns() < self.downlink_lost_until_ns:
+            return
         try:
             self.sock.sendto(msg.pack(self.mav), self.remote)
         except (ConnectionRefusedError, BlockingIOError):

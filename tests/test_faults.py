@@ -88,7 +88,7 @@ def test_malformed_flood_on_every_key_while_hovering(tmp_path):
         p = np.array([m.p for m in link.truth_log["d0"][k0:]])
         err = np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1)
         print(f"{n * len(pubs)} malformed messages in {flood_s:.1f} s; hover error max {err.max() * 100:.1f} cm")
-        assert link.state["d0"].mode is P.FlightMode.HOVER and err.max() < 0.05
+        assert link.state["d0"].mode is P.FlightMode.HOVER and err.max() < 0.05, link.state["d0"]
         # the groundstation's own decoders (state, truth, event) rejected and counted every one
         for name in ("state", "truth", "event"):
             assert link._decoders[name].rejected_total == n, name
@@ -207,3 +207,102 @@ def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
     time.sleep(0.5)                                     # the planners' parent-death signal
     assert not _pids_mentioning(str(tmp_path)), "a process of this test is still running"
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]
+
+
+def test_mavlink_downlink_loss_the_onboard_reports_and_lands(tmp_path):
+    """The flight controller's messages stop reaching the companion for 4 s (IMU, rotor speeds, landed state):
+    the onboard flags FC_LINK_LOST within fc_link_timeout_s and lands on the mocap estimate, flying thrust and
+    body rates through the flight controller's own rate loop (INDI has no gyro now); every touchdown is slower
+    than 1 m/s; its commands keep the watchdog quiet; once the link is back it disarms on the ground."""
+    with hil(tmp_path) as (link, _, _):
+        _take_off(link, "d0", 1.0)
+        time.sleep(0.5)
+        t0 = time.monotonic_ns()
+        link.inject_fault("d0", P.FaultKind.MAVLINK_DOWNLINK, 4.0)
+        link.wait_states(lambda s: s.has(P.StateFlag.FC_LINK_LOST), 2, "the FC link to be declared lost")
+        st = link.state["d0"]
+        assert st.mode is P.FlightMode.LAND
+        assert (st.stamp_ns - t0) * 1e-9 <= CFG.safety.fc_link_timeout_s + 0.05
+        link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landed", ["d0"])
+        touchdowns = [round(e.value, 2) for e in _events(link, "d0", P.SimEventKind.TOUCHDOWN)]
+        print(f"downlink lost: FC_LINK_LOST after {(st.stamp_ns - t0) * 1e-9:.3f} s; touchdowns {touchdowns} m/s")
+        assert not _events(link, "d0", P.SimEventKind.CRASH), link.events["d0"]
+        assert touchdowns and max(touchdowns) < 1.0, link.events["d0"]
+        assert not _events(link, "d0", P.SimEventKind.WATCHDOG_CUT)
+
+
+def test_mavlink_uplink_loss_the_flight_controller_cuts_the_motors(tmp_path):
+    """The companion's commands stop reaching the flight controller: its watchdog cuts the motors just after
+    0.1 s; the onboard hears the crash from the flight controller and reports it."""
+    with hil(tmp_path) as (link, _, _):
+        _take_off(link, "d0", 0.5)
+        link.inject_fault("d0", P.FaultKind.MAVLINK_UPLINK, 3.0)
+        link.wait_for(lambda: _events(link, "d0", P.SimEventKind.WATCHDOG_CUT), 3, "the watchdog")
+        cut = _events(link, "d0", P.SimEventKind.WATCHDOG_CUT)[0]
+        assert 0.1 < cut.value < 0.12
+        link.wait_states(lambda s: s.has(P.StateFlag.CRASHED) and s.mode is P.FlightMode.OFF, 5,
+                         "the onboard to report the crash")
+
+
+def test_onboard_cpu_starvation_counts_overruns_and_safety_still_triggers(tmp_path):
+    """The onboard process is stopped for 30 ms out of every 100 ms (SIGSTOP/SIGCONT: a starved CPU) while it
+    hovers, and the mocap is lost meanwhile: its loop overruns are counted, the flight controller's watchdog
+    does not trip (30 ms < 0.1 s), and the stale-estimate rule still lands the drone softly."""
+    with hil(tmp_path) as (link, group, _):
+        _take_off(link, "d0", 1.0)
+        onboard = next(c for c in group.children if c.name == "onboard-d0")
+        t_end = time.monotonic() + 6.0
+        faulted = False
+        try:
+            while time.monotonic() < t_end:
+                os.kill(onboard.pid, signal.SIGSTOP)
+                time.sleep(0.03)
+                os.kill(onboard.pid, signal.SIGCONT)
+                time.sleep(0.07)
+                if not faulted and time.monotonic() > t_end - 4.5:
+                    link.inject_fault("d0", P.FaultKind.MOCAP_OUTAGE, 5.0)
+                    faulted = True
+        finally:
+            os.kill(onboard.pid, signal.SIGCONT)
+        assert link.state["d0"].has(P.StateFlag.ESTIMATE_STALE)
+        _land_softly(link, "d0")
+        assert not _events(link, "d0", P.SimEventKind.WATCHDOG_CUT)
+        group.stop(onboard)
+    metrics = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())
+    print(f"overruns {metrics['overruns']}, period p99 {metrics['period_ms']['p99']} ms")
+    assert metrics["overruns"] >= 40            # at least one per stop, 60 stops
+
+
+def test_a_planner_killed_mid_race_ends_it_with_a_reason_and_everyone_lands(tmp_path):
+    """SIGKILL one planner process in a two-drone HIL race: the groundstation ends the race with the reason
+    recorded, lands both drones (the orphaned one hovered at its last reference's end meanwhile), nothing
+    crashes, every process is gone."""
+    from tests.test_hil import _emulator_events, _race_cli
+
+    out = tmp_path / "race"
+    proc = _race_cli(out)
+    try:
+        deadline = time.monotonic() + 120
+        killed = False
+        while time.monotonic() < deadline and not killed and proc.poll() is None:
+            log = out / "logs" / "planner-d1.log"
+            if log.exists() and "racing" in log.read_text():      # the planner saw the race start
+                time.sleep(0.3)
+                pids = _pids_mentioning(str(out / "planner-d1-metrics.json"))
+                if pids and proc.poll() is None:
+                    os.kill(pids[0], signal.SIGKILL)
+                    killed = True
+            time.sleep(0.1)
+        _, stderr = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert killed and proc.returncode == 0, stderr[-3000:]
+    result = json.loads((out / "result.json").read_text())
+    reasons = " ".join(e["detail"] for e in result["events"] if e["kind"] == "finish")
+    print(f"verdict: {result['reason']}; finish: {reasons}")
+    assert result["reason"] and reasons
+    assert result["hil"]["crashes"] == {} and all(result["hil"]["landed"].values())
+    assert not _emulator_events(out, "crash")
+    assert not _pids_mentioning(str(out))
