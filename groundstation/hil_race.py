@@ -251,6 +251,8 @@ def _watch(link: DroneLink, referee: RefereeNode, drones: list[str], group: Proc
             st = link.state[d]
             if st is not None and st.mode not in (P.FlightMode.HOVER, P.FlightMode.TRACKING):
                 referee.finish(f"{d} left the race (mode {st.mode.name}, flags {st.flags!r})")
+            if d not in link.alive:          # its liveliness token is gone: the drone's Zenoh peer is lost
+                referee.finish(f"{d} lost (its liveliness token disappeared)")
         if _dead(group):
             referee.finish("a process died: " + ", ".join(c.name for c in group.children if not c.alive()))
         if time.monotonic() > deadline:

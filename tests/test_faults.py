@@ -306,3 +306,46 @@ def test_a_planner_killed_mid_race_ends_it_with_a_reason_and_everyone_lands(tmp_
     assert result["hil"]["crashes"] == {} and all(result["hil"]["landed"].values())
     assert not _emulator_events(out, "crash")
     assert not _pids_mentioning(str(out))
+
+
+def test_zenoh_peer_loss_and_reconnection_are_seen_through_liveliness(tmp_path):
+    """A drone's onboard process disappears from the Zenoh mesh (SIGKILL: its TCP links close) and a new one
+    joins on the same ports: the groundstation sees the liveliness token go and come back, and the new
+    process's estimates are fresh again (on the ground: nothing to crash)."""
+    from groundstation.hil_world import start_onboard
+
+    group = ProcessGroup(tmp_path / "logs", stop_timeout_s=3.0)
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    link = None
+    try:
+        from groundstation.hil_world import start_emulator
+
+        mav = start_emulator(group, mesh, [DronePlacement("d0", (0.0, 0.0, 0.0))], 0)
+        first = start_onboard(group, mesh, "d0", *mav["d0"])
+        link = DroneLink(session, ["d0"])
+        link.wait_alive(["d0"], 60)
+        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "a fresh estimate")
+        old_seq = link.state["d0"].seq
+        t0 = time.monotonic()
+        os.kill(first.pid, signal.SIGKILL)
+        first.proc.wait()
+        link.wait_for(lambda: "d0" not in link.alive, 5, "the liveliness token to disappear")
+        lost_s = time.monotonic() - t0
+        second = start_onboard(group, mesh, "d0", *mav["d0"])      # reconnects to every endpoint of the mesh
+        t1 = time.monotonic()
+        link.wait_alive(["d0"], 60)
+        back_s = time.monotonic() - t1
+        link.wait_states(lambda s: s.seq < old_seq and s.has(P.StateFlag.ESTIMATE_FRESH), 30,
+                         "fresh estimates from the new process")
+        print(f"liveliness lost {lost_s:.3f} s after the kill; back {back_s:.2f} s after the restart")
+        assert second.alive()
+        assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.ACCEPTED
+        assert link.command("d0", P.CommandKind.DISARM) is P.CommandResult.ACCEPTED
+    finally:
+        if link is not None:
+            link.close()
+        group.stop_all()
+        session.close()
+    assert not _pids_mentioning(str(tmp_path))
