@@ -35,8 +35,14 @@ training:
     lateral_m: 0.4
     speed_min_fraction: 0.0   # from rest (a race starts there) to the planned speed
     speed_max_fraction: 1.0
+    accel_std_mps2: 0.0       # initial acceleration per axis, Gaussian (0: from a = 0)
   warm_start:               # not in the paper: fit both networks to MPG's equilibria first (groundstation/warm_start.py)
     states_per_track: 1024
     passes: 40
     learning_rate: 1.0e-3
+    position_scale_m: 0.0   # > 0: the fit matches the equilibrium's trajectory too (0: inputs only; 0.05 m and
+    velocity_scale_mps: 0.0 # 0.05 m/s won 2 of 8 races against mpc_cvel, inputs only 3 of 8)
+    dagger_rounds: 0        # > 0: label the states the fitted policy's rollouts visit, and refit (DAgger; 2 rounds
+                            # added ~390 states near collisions and lost 8 of 8 races by collisions)
+    dagger_episodes: 16     # 16 rollouts of 3 s: ~960 states a round
     workers: 2

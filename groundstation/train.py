@@ -78,6 +78,11 @@ def sample_game_state(track: Track, game: LMPGGame, settings, rng: np.random.Gen
         states[i, 3:6] = speed * t
         states[i, 9] = s
         states[i, 10] = min(speed, game.limits.v_theta_max)
+        if st.accel_std_mps2 > 0:
+            lim = game.limits
+            a = rng.normal(scale=st.accel_std_mps2, size=3)
+            states[i, 6:9] = np.clip(a, [-lim.accel_xy_max, -lim.accel_xy_max, lim.accel_z_min],
+                                     [lim.accel_xy_max, lim.accel_xy_max, lim.accel_z_max])
     return states, attacker
 
 
@@ -148,7 +153,8 @@ class Trainer:
         self.setup = setup
         base = settings or load_lmpg_settings(setup.config)
         tr = base.training
-        tr = replace(tr, epochs=setup.epochs or tr.epochs, episodes_per_epoch=setup.episodes or tr.episodes_per_epoch,
+        tr = replace(tr, epochs=tr.epochs if setup.epochs is None else setup.epochs,
+                     episodes_per_epoch=setup.episodes or tr.episodes_per_epoch,
                      learning_rate=setup.learning_rate or tr.learning_rate,
                      eval_every=tr.eval_every if setup.eval_every is None else setup.eval_every)
         self.settings = replace(base, training=tr)
@@ -177,41 +183,56 @@ class Trainer:
 
     # ------------------------------------------------------------------ warm start
     def warm_start(self, log=print) -> dict:
-        """Fit both networks to MPG's equilibria on random game states (``groundstation.warm_start``)."""
+        """Fit both networks to MPG's equilibria (``groundstation.warm_start``): first on random game states, then,
+        for ``dagger_rounds``, also on the states the fitted policy's own rollouts visit (DAgger: a fit is only
+        good where its data was, and a closed loop drifts from there)."""
         from groundstation.warm_start import LABEL_FILE, equilibrium_labels, fit, save_labels
 
-        ws = self.settings.training.warm_start
+        ws, tr = self.settings.training.warm_start, self.settings.training
         started = time.perf_counter()
         path = self.out / LABEL_FILE
         cached = dict(np.load(path)) if path.is_file() else {}
         rng = np.random.default_rng(20_000 + self.setup.seed)  # its own stream: Alg. 1's draws stay as they were
-        states, attacker, targets, solved = [], [], [], 0
-        for tid, track in enumerate(self.tracks):
-            key = f"track{tid}_"
-            draws = [sample_game_state(track, self.game, self.settings.training, rng)
-                     for _ in range(ws.states_per_track)]
-            s = np.stack([d[0] for d in draws])
-            a = np.array([d[1] for d in draws])
+        data = [[np.zeros((0, 2, NX)), np.zeros(0, dtype=int), None] for _ in self.tracks]
+        label_s, history = 0.0, []
+
+        def label(tid: int, key: str, s: np.ndarray, a: np.ndarray) -> None:
+            nonlocal label_s
+            t0 = time.perf_counter()
             if key + "states" in cached and np.array_equal(cached[key + "states"], s):
                 y, ok = cached[key + "targets"], cached[key + "ok"]
             else:
-                t0 = time.perf_counter()
-                y, ok, res = equilibrium_labels(track, self.rules, self.config, s, a, ws.workers)
-                log(f"warm start: {track.name}: MPG labelled {ok.sum()}/{len(ok)} states in "
+                y, ok, res = equilibrium_labels(self.tracks[tid], self.rules, self.config, s, a, ws.workers)
+                log(f"warm start: {self.tracks[tid].name}: MPG labelled {ok.sum()}/{len(ok)} states in "
                     f"{time.perf_counter() - t0:.0f} s (median residual {np.nanmedian(res):.2g})")
                 cached.update({key + "states": s, key + "targets": y, key + "ok": ok, key + "residual": res})
                 save_labels(path, cached)
-            states.append(s[ok])
-            attacker.append(a[ok])
-            targets.append(y[ok])
-            solved += int(ok.sum())
-        label_s = time.perf_counter() - started
-        history = fit(self.game, states, attacker, targets, ws.passes, self.settings.training.batch_size,
-                      ws.learning_rate, rng, None if self.setup.quiet else log)
+            d = data[tid]
+            d[0], d[1] = np.concatenate([d[0], s[ok]]), np.concatenate([d[1], a[ok]])
+            d[2] = y[ok] if d[2] is None else np.concatenate([d[2], y[ok]])
+            label_s += time.perf_counter() - t0
+
+        for tid, track in enumerate(self.tracks):
+            draws = [sample_game_state(track, self.game, tr, rng) for _ in range(ws.states_per_track)]
+            label(tid, f"track{tid}_", np.stack([d[0] for d in draws]), np.array([d[1] for d in draws]))
+        for r in range(ws.dagger_rounds + 1):
+            history += fit(self.game, [d[0] for d in data], [d[1] for d in data], [d[2] for d in data], ws,
+                           tr.batch_size, rng, None if self.setup.quiet else log)
+            if r == ws.dagger_rounds:
+                break
+            policy = RolloutPolicy(self.game, 0.0)
+            visited: list[list] = [[] for _ in self.tracks]
+            for m in range(ws.dagger_episodes):
+                tid = m % len(self.tracks)
+                visited[tid] += rollout(self.tracks[tid], self.game, policy, self.world_cfg, rng, tr)
+            for tid, v in enumerate(visited):
+                if v:
+                    label(tid, f"track{tid}_dagger{r + 1}_", np.stack([x[0] for x in v]), np.array([x[1] for x in v]))
         wall = time.perf_counter() - started
         self.wall_s += wall
-        self.warm_start_log = {"states": solved, "label_s": round(label_s, 1), "fit_s": round(wall - label_s, 1),
-                               "fit_loss_first": history[0], "fit_loss_last": history[-1]}
+        self.warm_start_log = {"states": int(sum(len(d[0]) for d in data)), "label_s": round(label_s, 1),
+                               "fit_s": round(wall - label_s, 1), "fit_loss_first": history[0],
+                               "fit_loss_last": history[-1], "dagger_rounds": ws.dagger_rounds}
         return self.warm_start_log
 
     # ------------------------------------------------------------------ one epoch
@@ -301,6 +322,8 @@ class Trainer:
         writer = _tensorboard(self.out)
         if self.epoch == 0 and self.warm_start_log is None and tr.warm_start.states_per_track > 0:
             self.warm_start()
+            val = self.validate()
+            self.warm_start_log.update(val_cost_0=float(val[0]), val_cost_1=float(val[1]))
             self._save(self.out / "checkpoint.pt")
         start_epoch = self.epoch
         bar = tqdm(range(start_epoch, tr.epochs), desc="epochs", disable=self.setup.quiet, initial=start_epoch,

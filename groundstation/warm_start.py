@@ -86,17 +86,32 @@ def save_labels(path: Path, data: dict[str, np.ndarray]) -> None:
         np.savez(fh, **data)
 
 
-def fit(game, states: list[np.ndarray], attacker: list[np.ndarray], targets: list[np.ndarray], passes: int,
-        batch_size: int, learning_rate: float, rng: np.random.Generator, log=None) -> list[float]:
-    """Least squares of each network's raw output to its player's equilibrium inputs, scaled by the input limits.
-    ``states[t]`` (B_t, 2, 11), ``targets[t]`` (B_t, 2, K, 4) per track ``t``. Returns the mean loss per pass."""
+def fit(game, states: list[np.ndarray], attacker: list[np.ndarray], targets: list[np.ndarray], settings,
+        batch_size: int, rng: np.random.Generator, log=None) -> list[float]:
+    """Least squares of each network's raw output to its player's equilibrium: the inputs scaled by their limits,
+    and the trajectory they produce — positions and velocities (with ``v_theta``) scaled by
+    ``settings.position_scale_m`` / ``velocity_scale_mps``. The states are linear in the inputs, so this stays a
+    linear least-squares problem in the network's output; without them a jerk error of a few per cent of its
+    limit integrates to ~0.5 m/s of speed over the horizon, and R6 is a hard limit. ``states[t]`` (B_t, 2, 11),
+    ``targets[t]`` (B_t, 2, K, 4) per track ``t``. Returns the mean loss per pass."""
+    from planners.dynamics import POS, VEL, VTHETA
     from planners.lmpg.encoding import encode
 
+    passes, learning_rate = settings.passes, settings.learning_rate
     limit = game._limit
+    w_p = 1.0 / settings.position_scale_m ** 2 if settings.position_scale_m > 0 else 0.0
+    w_v = 1.0 / settings.velocity_scale_mps ** 2 if settings.velocity_scale_mps > 0 else 0.0
+
+    def trajectory(t, i, x0, u):
+        xs = game.batch_costs[t].states(x0, u)
+        return xs[:, :, POS], torch.cat([xs[:, :, VEL], xs[:, :, VTHETA:VTHETA + 1]], dim=2)
+
     optimizers = [torch.optim.Adam(game.parameters(i), lr=learning_rate) for i in range(2)]
     obs = [[torch.as_tensor(encode(game.tracks[t], s[:, i], s[:, 1 - i], a == i, game.observation))
             for i in range(2)] for t, (s, a) in enumerate(zip(states, attacker, strict=True))]
     goal = [[torch.as_tensor(y[:, i]) for i in range(2)] for y in targets]
+    with torch.no_grad():
+        goal_xs = [[trajectory(t, i, s[:, i], goal[t][i]) for i in range(2)] for t, s in enumerate(states)]
     history = []
     for p in range(passes):
         batches = [(t, order[a:a + batch_size]) for t, y in enumerate(targets)
@@ -111,11 +126,17 @@ def fit(game, states: list[np.ndarray], attacker: list[np.ndarray], targets: lis
                 for group in opt.param_groups:
                     group["lr"] = lr
                 opt.zero_grad()
-                err = (game.nets[i](obs[t][i][idx_t]) - goal[t][i][idx_t]) / limit
-                loss = (err ** 2).sum((1, 2)).mean()
+                u = game.nets[i](obs[t][i][idx_t])
+                loss = (((u - goal[t][i][idx_t]) / limit) ** 2).sum((1, 2))
+                if w_p or w_v:
+                    p, v = trajectory(t, i, states[t][idx, i], u)
+                    p_goal, v_goal = goal_xs[t][i]
+                    loss = loss + w_p * ((p - p_goal[idx_t]) ** 2).sum((1, 2)) \
+                        + w_v * ((v - v_goal[idx_t]) ** 2).sum((1, 2))
+                loss = loss.mean()
                 loss.backward()
                 opt.step()
-                losses.append(float(loss))
+                losses.append(float(loss.detach()))
         history.append(float(np.mean(losses)))
         if log is not None:
             log(f"warm start pass {p + 1}/{passes}: |du/limit|^2 {history[-1]:.3f} "

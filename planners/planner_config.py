@@ -78,6 +78,21 @@ class Margins:
 
 
 @dataclass(frozen=True)
+class LMPGGuardSettings:
+    """The ``lmpg`` speed guard (``planners.lmpg.planner``): a plan whose first ``horizon_s`` exceed the role's
+    limit minus ``margin_mps`` is repaired by the MPC's SQP. Only the start of a plan is ever flown (a new one
+    replaces it every replanning period, delays included); a learned policy's error grows along the horizon."""
+
+    enabled: bool
+    margin_mps: float
+    horizon_s: float
+
+    def __post_init__(self):
+        require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
+        require(self.horizon_s > 0, "horizon_s", "must be positive")
+
+
+@dataclass(frozen=True)
 class SQPSettings:
     """Gauss-Newton SQP of the contouring MPC."""
 
@@ -130,6 +145,7 @@ class PlannerConfig:
     margins: Margins
     sqp: SQPSettings
     mpg: MPGSettings
+    lmpg_guard: LMPGGuardSettings
 
     def point_mass(self) -> PointMassModel:
         return PointMassModel(self.model.dt_s, self.model.horizon)

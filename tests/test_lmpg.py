@@ -203,7 +203,8 @@ def _tiny_trainer(out, seed=0, epochs=2, resume=None, warm_states=0):
     base = load_lmpg_settings()
     tr = replace(base.training, episodes_per_epoch=2, start_states_per_epoch=160, batch_size=32, passes_per_epoch=3,
                  validation_states=64, eval_every=0, epochs=epochs,
-                 warm_start=replace(base.training.warm_start, states_per_track=warm_states, passes=100, workers=1))
+                 warm_start=replace(base.training.warm_start, states_per_track=warm_states, passes=100, workers=1,
+                                            dagger_rounds=1, dagger_episodes=1))
     settings = replace(base, network=replace(base.network, hidden=(64, 64)), training=tr)
     return Trainer(TrainSetup(("lemniscate",), seed=seed, out=str(out), quiet=True, resume=resume), settings)
 
@@ -329,17 +330,18 @@ def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_pat
     bare = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", guard=False, timed=False)
     guarded = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
     tested = 0
-    for _ in range(40):
+    for _ in range(120):
         s = rng.uniform(0, track.length, 2)
         players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si) + rng.normal(scale=0.1, size=3),
                                     rng.normal(scale=0.5, size=3), float(si)) for si in (s[0], s[0] + 1.5))
         obs = Observation(0.0, 0, players, 0)
         limit = game.rules.max_speed(True) - guarded.guard_margin
-        if np.max(np.linalg.norm(bare.plan(obs).states[1:, 3:6], axis=1)) <= limit:
+        if np.max(np.linalg.norm(bare.plan(obs).states[1:1 + guarded._guard_stages, 3:6], axis=1)) <= limit:
             continue
         plan = guarded.plan(obs)
         assert plan.extras["guarded"]
-        assert np.max(np.linalg.norm(plan.states[1:11, 3:6], axis=1)) <= game.rules.max_speed(True)
+        flown = plan.states[1:1 + guarded._guard_stages, 3:6]
+        assert np.max(np.linalg.norm(flown, axis=1)) <= game.rules.max_speed(True)
         repair = guarded._repair
         theta = bare.plan(obs).states[1:, 9]
         ctx = repair.cost.context(theta, plan.opponent[1:, 0:3], attacker=True,
@@ -358,3 +360,24 @@ def test_a_missing_model_names_the_shipped_ones_and_the_command():
 
     with pytest.raises(ModelNotFound, match="groundstation train"):
         model_path("lmpg_no_such_track")
+
+
+def test_start_states_with_accelerations_stay_inside_the_thrust_box():
+    from dataclasses import replace
+
+    from groundstation.train import sample_game_state
+    from planners.lmpg.game import LMPGGame
+    from planners.lmpg.settings import load_lmpg_settings
+
+    settings = load_lmpg_settings()
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    game = LMPGGame([track], rules, config, settings.network.shape(), 0)
+    tr = replace(settings.training, start=replace(settings.training.start, accel_std_mps2=4.0))
+    rng = np.random.default_rng(0)
+    acc = np.concatenate([sample_game_state(track, game, tr, rng)[0][:, 6:9] for _ in range(200)])
+    lim = game.limits
+    assert np.all(np.abs(acc[:, 0:2]) <= lim.accel_xy_max + 1e-12)
+    assert np.all((acc[:, 2] >= lim.accel_z_min - 1e-12) & (acc[:, 2] <= lim.accel_z_max + 1e-12))
+    assert 2.0 < np.std(acc[:, 0]) < 4.5  # drawn, not zero
+    rng = np.random.default_rng(0)
+    assert np.all(sample_game_state(track, game, settings.training, rng)[0][:, 6:9] == 0.0)  # default: a = 0

@@ -22,12 +22,13 @@ from groundstation.tournament import load_results, summary_dict
 from planners.lmpg.planner import MODEL_DIR
 
 KEEP = ("format", "networks", "network", "horizon", "epoch", "steps", "wall_time_s", "setup", "lmpg_settings",
-        "planner_config", "tracks", "speed", "machine")
+        "planner_config", "tracks", "speed", "machine", "warm_start")
 
 
 def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[dict]]]) -> str:
     history = data.get("history") or []
-    last = history[-1] if history else {}
+    warm = data.get("warm_start") or {}
+    last = history[-1] if history else warm
     setup = data.get("setup", {})
     lines = [f"# Model card: `{name}`", "",
              f"LMPG policy (paper Sec. V): two networks (attacker and defender roles both learned by each), "
@@ -36,7 +37,9 @@ def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[
              f"| trained on | {', '.join(data.get('tracks', []))} ({data.get('speed')} speed) |",
              f"| command | `{command}` |" if command else "| command | (not given) |",
              f"| seed | {setup.get('seed')} |",
-             f"| epochs / gradient steps | {data.get('epoch')} / {data.get('steps')} |",
+             "| equilibrium warm start (MPG-labelled states, labelling / fit s) | "
+             + (f"{warm.get('states')} ({warm.get('label_s')} / {warm.get('fit_s')})" if warm else "none") + " |",
+             f"| Alg. 1 epochs / gradient steps | {data.get('epoch')} / {data.get('steps')} |",
              f"| wall time in rollouts and updates | {data.get('wall_time_s', float('nan')) / 60:.1f} min |",
              f"| machine | {data.get('machine')} |",
              f"| final validation J^0 / J^1 | {last.get('val_cost_0', float('nan')):.1f} / "

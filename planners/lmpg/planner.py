@@ -8,7 +8,8 @@ thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/m
 
 **Speed guard** (not in the paper): a learned policy is only approximately optimal, and near R6's hard speed
 limit an approximation error loses the race on the spot. When the policy's plan exceeds the role's limit minus
-``guard_margin_mps`` at any stage, the plan is repaired by the MPC's SQP (the same problem ``mpc_sopt`` solves:
+``lmpg_guard.margin_mps`` within its first ``lmpg_guard.horizon_s`` (``configs/planner.yaml``), the plan is
+repaired by the MPC's SQP (the same problem ``mpc_sopt`` solves:
 this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
 strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records; it
 can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy.
@@ -81,11 +82,17 @@ class LMPGPlanner:
         self._mlps = [NumpyMLP(net) for net in nets]
         self._project = [ChannelProjector(self.limits, self.model.dt, self.model.horizon) for _ in range(2)]
         self.relax = relax
-        self.guard = guard
-        self.guard_margin = config.margins.speed_mps / 2.0  # half the exact solvers' margin below R6
+        self.guard = guard and config.lmpg_guard.enabled
+        self.guard_margin = config.lmpg_guard.margin_mps
+        self._guard_stages = max(1, min(self.model.horizon, round(config.lmpg_guard.horizon_s / self.model.dt)))
         # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
-        self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if guard else None
+        # ... and the speed the policy was trained to plan (training's margin): a repair that flies faster than
+        # that takes the drone to states the policy never saw, where it errs again
+        trained_margin = (self.meta.get("planner_config") or {}).get("margins", {}).get("speed_mps")
+        if trained_margin is not None:
+            repair_cfg = replace(repair_cfg, margins=replace(repair_cfg.margins, speed_mps=float(trained_margin)))
+        self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if self.guard else None
         self.guarded = 0
         self.last: Plan | None = None
 
@@ -121,7 +128,7 @@ class LMPGPlanner:
         guarded = False
         if self.guard:
             limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
-            if np.max(np.linalg.norm(states[1:, 3:6], axis=1)) > limit:
+            if np.max(np.linalg.norm(states[1:1 + self._guard_stages, 3:6], axis=1)) > limit:
                 repaired = self._guard(obs, ego_state, us, prediction)
                 if repaired is not None:
                     us, states, guarded = repaired.us, repaired.xs, True

@@ -54,6 +54,8 @@ class StartSampling:
     lateral_m: float           # each drone's offset from the centre line, uniform in +-this (horizontal and up)
     speed_min_fraction: float  # initial speed, uniform between these fractions of the role's limit
     speed_max_fraction: float
+    accel_std_mps2: float      # initial acceleration, Gaussian per axis, clipped to the thrust box (a race's
+                               # drones always accelerate; a policy that only saw a = 0 extrapolates from there)
 
     def __post_init__(self):
         require(0 <= self.gap_min_m <= self.gap_max_m, "gap_max_m", "needs 0 <= gap_min_m <= gap_max_m")
@@ -61,6 +63,7 @@ class StartSampling:
         require(self.lateral_m >= 0, "lateral_m", "must be >= 0")
         require(0 <= self.speed_min_fraction <= self.speed_max_fraction <= 1.2, "speed_max_fraction",
                 "needs 0 <= min <= max <= 1.2")
+        require(self.accel_std_mps2 >= 0, "accel_std_mps2", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -71,6 +74,10 @@ class WarmStartSettings:
     states_per_track: int      # game states labelled by MPG per track (0: no warm start)
     passes: int                # least-squares passes over them
     learning_rate: float       # Adam's, decayed to 0 by a cosine over the passes
+    position_scale_m: float    # the fit also matches the trajectory: a position error of this size costs as much
+    velocity_scale_mps: float  # as an input error of its limit, and so does this velocity error (0: inputs only)
+    dagger_rounds: int         # then this many rounds of: roll the fitted policy out, label what it visits, refit
+    dagger_episodes: int       # rollouts per round (each ``episode_s`` long)
     workers: int               # labelling processes
 
     def __post_init__(self):
@@ -78,6 +85,9 @@ class WarmStartSettings:
         require(self.passes >= 1, "passes", "must be >= 1")
         require(self.learning_rate > 0, "learning_rate", "must be positive")
         require(self.workers >= 1, "workers", "must be >= 1")
+        require(self.dagger_rounds >= 0 and self.dagger_episodes >= 0, "dagger_rounds", "must be >= 0")
+        require(self.position_scale_m >= 0, "position_scale_m", "must be >= 0")
+        require(self.velocity_scale_mps >= 0, "velocity_scale_mps", "must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -108,7 +118,8 @@ class TrainingSettings:
     warm_start: WarmStartSettings
 
     def __post_init__(self):
-        for name in ("epochs", "episodes_per_epoch", "batch_size", "passes_per_epoch", "validation_states"):
+        require(self.epochs >= 0, "epochs", "must be >= 0 (0: the warm start only)")
+        for name in ("episodes_per_epoch", "batch_size", "passes_per_epoch", "validation_states"):
             require(getattr(self, name) >= 1, name, "must be >= 1")
         require(self.episode_s > 0, "episode_s", "must be positive")
         require(self.start_states_per_epoch >= 0, "start_states_per_epoch", "must be >= 0")
