@@ -66,10 +66,15 @@ def main(argv: list[str] | None = None) -> int:
     # Zenoh's runtime threads (started with the session) and callback threads (started with each subscriber)
     # inherit the scheduling of the thread that creates them: create them at zenoh_thread_priority, then put
     # this (the loop's) thread at scheduling_priority.
-    loop_priority = cfg.loop.scheduling_priority
-    warning = set_realtime(cfg.loop.zenoh_thread_priority or loop_priority)
+    # Import everything first: seconds of module loading at a real-time priority would starve every other
+    # real-time process on the machine (another drone's loop on a HIL machine).
+    import zenoh  # noqa: F401
+
     from onboard.mavlink_link import FlightControllerLink
     from onboard.node import OnboardNode
+
+    loop_priority = cfg.loop.scheduling_priority
+    warning = set_realtime(cfg.loop.zenoh_thread_priority or loop_priority)
 
     try:
         link = FlightControllerLink(args.port, args.fc_port, args.fc_host, max_accel_mps2=cfg.link.imu_max_accel_mps2,

@@ -284,7 +284,10 @@ def main(argv: list[str] | None = None) -> int:
     except (ConfigError, FileNotFoundError, ValueError) as exc:
         return fail(str(exc))
     # Zenoh threads inherit the creating thread's scheduling: create them (session, subscribers) at
-    # zenoh_thread_priority, then run the loop at scheduling_priority.
+    # zenoh_thread_priority, then run the loop at scheduling_priority. Import zenoh first: module loading at a
+    # real-time priority would starve the other real-time processes of the machine.
+    import zenoh  # noqa: F401
+
     warning = set_realtime(cfg.zenoh_thread_priority or cfg.scheduling_priority)
     try:
         session = P.open_session(args.zenoh_listen, args.zenoh_connect, args.zenoh_config)
