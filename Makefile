@@ -18,7 +18,7 @@ $(VENV)/.bootstrapped: pyproject.toml
 .venv: $(VENV)/.bootstrapped
 
 race: $(VENV)/.bootstrapped
-	$(VENV)/bin/groundstation race --players mpc_sopt mpc_cvel --track lemniscate --speed high --mode sync --seed 1 --out runs/make-race
+	$(VENV)/bin/groundstation race --players lmpg mpc_sopt --track lemniscate --speed high --mode sync --seed 1 --out runs/make-race
 
 test: $(VENV)/.bootstrapped
 	$(PY) -m pytest -q
@@ -29,20 +29,23 @@ lint: $(VENV)/.bootstrapped
 bench: $(VENV)/.bootstrapped
 	$(PY) -m tools.bench_planners --out runs/bench_planners.json
 
-# Retrain and ship the LMPG models (planners/lmpg/models/*.pt + model cards): about 40 minutes each on two cores.
-TRAIN_MIN ?= 35
+# Retrain and ship the LMPG models (planners/lmpg/models/*.pt + model cards). The shipped recipe is the equilibrium
+# warm start alone (configs/lmpg.yaml: 2048 MPG-labelled states per track, ~5-13 min each on two cores); EPOCHS > 0
+# adds Alg. 1 epochs after it (on the lemniscate they made the policy lose more, see docs/results.md).
+EPOCHS ?= 0
 PAPER_TRACKS := lemniscate lissajous lemniscate3d trefoil
+GEN_TRACKS := train_hill train_oval train_peanut train_slalom
 models: $(VENV)/.bootstrapped
 	for t in $(PAPER_TRACKS); do \
-	  $(VENV)/bin/groundstation train --tracks $$t --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0 --quiet --out runs/train/lmpg_$$t && \
+	  $(VENV)/bin/groundstation train --tracks $$t --epochs $(EPOCHS) --eval-every 0 --quiet --out runs/train/lmpg_$$t && \
 	  $(VENV)/bin/groundstation tournament --players lmpg@runs/train/lmpg_$$t/checkpoint.pt mpc_cvel --tracks $$t --mode async --starts 20 --quiet --out runs/eval/lmpg_$$t && \
 	  $(PY) -m tools.ship_model runs/train/lmpg_$$t/checkpoint.pt lmpg_$$t --eval runs/eval/lmpg_$$t \
-	    --command "groundstation train --tracks $$t --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0" || exit 1; \
+	    --command "groundstation train --tracks $$t --epochs $(EPOCHS) --eval-every 0" || exit 1; \
 	done
-	$(VENV)/bin/groundstation train --tracks train_oval train_peanut train_hill train_slalom --config configs/lmpg_gen.yaml --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0 --quiet --out runs/train/lmpg_gen
+	$(VENV)/bin/groundstation train --tracks $(GEN_TRACKS) --config configs/lmpg_gen.yaml --epochs $(EPOCHS) --eval-every 0 --quiet --out runs/train/lmpg_gen
 	$(VENV)/bin/groundstation tournament --players lmpg_gen@runs/train/lmpg_gen/checkpoint.pt mpc_sopt --tracks $(PAPER_TRACKS) --mode async --starts 5 --quiet --out runs/eval/lmpg_gen
 	$(PY) -m tools.ship_model runs/train/lmpg_gen/checkpoint.pt lmpg_gen --eval runs/eval/lmpg_gen \
-	  --command "groundstation train --tracks train_oval train_peanut train_hill train_slalom --config configs/lmpg_gen.yaml --epochs 100000 --time-limit-min $(TRAIN_MIN) --eval-every 0"
+	  --command "groundstation train --tracks $(GEN_TRACKS) --config configs/lmpg_gen.yaml --epochs $(EPOCHS) --eval-every 0"
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

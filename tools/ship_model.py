@@ -59,6 +59,7 @@ def main(argv=None) -> int:
     parser.add_argument("checkpoint")
     parser.add_argument("name", help="model name: lmpg_<track> or lmpg_gen")
     parser.add_argument("--command", default="", help="the training command, for the card")
+    parser.add_argument("--notes", default="", help="a paragraph for the card (e.g. where cached labels came from)")
     parser.add_argument("--eval", nargs="*", default=[], metavar="DIR", help="tournament folders to summarise")
     args = parser.parse_args(argv)
     data = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
@@ -78,6 +79,8 @@ def main(argv=None) -> int:
                                 f"{sorted({r['task']['track'] for r in rows})})", summary_dict(rows)))
     shipped["history"] = data.get("history", [])[-1:]
     text = card(args.name, {**shipped, "history": data.get("history", [])}, args.command, evaluations)
+    if args.notes:
+        text += f"\n## Notes\n\n{args.notes}\n"
     with atomic_path(MODEL_DIR / f"{args.name}.md") as tmp:
         tmp.write_text(text)
     print(json.dumps({"model": str(MODEL_DIR / f"{args.name}.pt"), "card": str(MODEL_DIR / f"{args.name}.md")}))
