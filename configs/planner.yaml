@@ -44,5 +44,6 @@ mpg:                      # the model predictive game (planners.mpg)
   multistart_distance_m: 0.3  # near the defender, try a fresh start for the attacker's best response too
 lmpg_guard:               # lmpg's speed guard (planners/lmpg/planner.py)
   enabled: true
-  margin_mps: 0.125       # repair a plan that comes within this of the role's speed limit (R6) ...
+  margin_mps: 0.125       # repair a plan that comes within this of the role's speed limit (R6), or, as the
+  collision_margin_m: 0.1 # attacker, closer to the predicted defender than R3's radius plus this, ...
   horizon_s: 0.5          # ... in its first 0.5 s (replanning every 50 ms plus the longest delay flown, 0.3 s)

@@ -8,7 +8,8 @@ thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/m
 
 **Speed guard** (not in the paper): a learned policy is only approximately optimal, and near R6's hard speed
 limit an approximation error loses the race on the spot. When the policy's plan exceeds the role's limit minus
-``lmpg_guard.margin_mps`` within its first ``lmpg_guard.horizon_s`` (``configs/planner.yaml``), the plan is
+``lmpg_guard.margin_mps`` within its first ``lmpg_guard.horizon_s`` (``configs/planner.yaml``), or, for the
+attacker, comes closer to the predicted defender than R3's radius plus ``collision_margin_m``, the plan is
 repaired by the MPC's SQP (the same problem ``mpc_sopt`` solves:
 this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
 strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records; it
@@ -84,6 +85,7 @@ class LMPGPlanner:
         self.relax = relax
         self.guard = guard and config.lmpg_guard.enabled
         self.guard_margin = config.lmpg_guard.margin_mps
+        self.guard_distance = rules.collision_radius_m + config.lmpg_guard.collision_margin_m
         self._guard_stages = max(1, min(self.model.horizon, round(config.lmpg_guard.horizon_s / self.model.dt)))
         # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
@@ -127,8 +129,12 @@ class LMPGPlanner:
         states = self.model.rollout(ego_state, us)
         guarded = False
         if self.guard:
+            g = self._guard_stages
             limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
-            if np.max(np.linalg.norm(states[1:1 + self._guard_stages, 3:6], axis=1)) > limit:
+            too_fast = np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)) > limit
+            too_close = obs.ego_is_attacker and prediction is not None and np.min(
+                np.linalg.norm(states[1:1 + g, 0:3] - prediction[1:1 + g, 0:3], axis=1)) < self.guard_distance
+            if too_fast or too_close:
                 repaired = self._guard(obs, ego_state, us, prediction)
                 if repaired is not None:
                     us, states, guarded = repaired.us, repaired.xs, True
