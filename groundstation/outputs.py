@@ -72,6 +72,7 @@ def result_dict(outcome: RaceOutcome) -> dict:
                 "statuses": dict(log.statuses),
                 "failure_messages": dict(log.messages),
                 "mean_iterations": round(float(np.mean(log.iterations)), 3) if log.iterations else None,
+                "guarded": log.guarded,
             }
             for log in outcome.players
         ],

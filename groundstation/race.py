@@ -58,6 +58,7 @@ class PlayerLog:
     iterations: list[int] = field(default_factory=list)
     statuses: Counter = field(default_factory=Counter)
     messages: Counter = field(default_factory=Counter)
+    guarded: int = 0          # plans a planner's guard repaired (lmpg: Plan.extras["guarded"])
 
     @property
     def failures(self) -> int:
@@ -215,6 +216,7 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
             log.cpu_times_s.append(cpu)
             log.iterations.append(plan.iterations)
             log.statuses[plan.status.value] += 1
+            log.guarded += bool(plan.extras.get("guarded", False))
             if plan.message and not plan.status.has_new_plan:
                 log.messages[plan.message] += 1
             activation = quantise_up(t + setup.mode.activation_delay(i, cpu), dt)

@@ -381,3 +381,20 @@ def test_start_states_with_accelerations_stay_inside_the_thrust_box():
     assert 2.0 < np.std(acc[:, 0]) < 4.5  # drawn, not zero
     rng = np.random.default_rng(0)
     assert np.all(sample_game_state(track, game, settings.training, rng)[0][:, 6:9] == 0.0)  # default: a = 0
+
+
+def test_the_shipped_models_load_by_name_and_race_with_their_guard_counted():
+    """``lmpg`` picks the race track's model, ``lmpg_gen`` the generalist; the race log counts guarded plans."""
+    from groundstation.outputs import result_dict
+    from groundstation.race import RaceSetup, run_race
+    from planners.registry import checkpoint_path
+
+    for track in ("lemniscate", "lissajous", "lemniscate3d", "trefoil"):
+        assert checkpoint_path("lmpg", track).name == f"lmpg_{track}.pt"
+    assert checkpoint_path("lmpg_gen", "lemniscate").name == "lmpg_gen.pt"
+    out = run_race(RaceSetup(("lmpg", "mpc_cvel"), "lemniscate", "high", laps=1, seed=2))
+    players = result_dict(out)["players"]
+    assert players[0]["failures"] == 0 and 0 <= players[0]["guarded"] <= players[0]["plans"]
+    assert players[1]["guarded"] == 0
+    assert out.result.reason in ("lead_time", "opponent_collision", "opponent_speed_limit", "opponent_track_limit",
+                                 "opponent_gate", "equal_lead_time")
