@@ -42,8 +42,9 @@ mpg:                      # the model predictive game (planners.mpg)
   best_response_iterations: 20
   best_response_cost_tolerance: 1.0e-5
   multistart_distance_m: 0.3  # near the defender, try a fresh start for the attacker's best response too
-lmpg_guard:               # lmpg's speed guard (planners/lmpg/planner.py)
+lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   enabled: true
   margin_mps: 0.125       # repair a plan that comes within this of the role's speed limit (R6), or, as the
-  collision_margin_m: 0.1 # attacker, closer to the predicted defender than R3's radius plus this, ...
+  collision_margin_m: 0.1 # attacker, closer to the predicted defender than R3's radius plus this, or further
+  corridor_m: 0.6         # than this from the centre line (gates are 1.6 m wide, the track limit 2 m) ...
   horizon_s: 0.5          # ... in its first 0.5 s (replanning every 50 ms plus the longest delay flown, 0.3 s)

@@ -81,18 +81,21 @@ class Margins:
 class LMPGGuardSettings:
     """The ``lmpg`` speed guard (``planners.lmpg.planner``): a plan whose first ``horizon_s`` exceed the role's
     limit minus ``margin_mps``, or (attacker) come within R3's radius plus ``collision_margin_m`` of the predicted
-    defender, is repaired by the MPC's SQP. Only the start of a plan is ever flown (a new one
-    replaces it every replanning period, delays included); a learned policy's error grows along the horizon."""
+    defender, or leave ``corridor_m`` around the centre line, is repaired by the MPC's SQP. Only the start of a
+    plan is ever flown (a new one replaces it every replanning period, delays included); a learned policy's error
+    grows along the horizon."""
 
     enabled: bool
     margin_mps: float
     collision_margin_m: float
+    corridor_m: float
     horizon_s: float
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
         require(self.horizon_s > 0, "horizon_s", "must be positive")
         require(self.collision_margin_m >= 0, "collision_margin_m", "must be >= 0")
+        require(self.corridor_m > 0, "corridor_m", "must be positive")
 
 
 @dataclass(frozen=True)

@@ -398,3 +398,19 @@ def test_the_shipped_models_load_by_name_and_race_with_their_guard_counted():
     assert players[1]["guarded"] == 0
     assert out.result.reason in ("lead_time", "opponent_collision", "opponent_speed_limit", "opponent_track_limit",
                                  "opponent_gate", "equal_lead_time")
+
+
+def test_the_guard_corridor_is_the_distance_to_the_centre_line():
+    from planners.lmpg.planner import LMPGPlanner, model_path
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    planner = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False)
+    s = np.linspace(3.0, 4.0, 5)
+    normal = np.cross(track.tangent(3.5), [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal)
+    centre = np.stack([track.position(x) for x in s])
+    inside = centre + (config.lmpg_guard.corridor_m - 0.05) * normal
+    outside = centre + (config.lmpg_guard.corridor_m + 0.05) * normal
+    assert not planner._off_corridor(centre, 3.0)
+    assert not planner._off_corridor(inside, 3.0)
+    assert planner._off_corridor(outside, 3.0)

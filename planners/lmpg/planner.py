@@ -6,14 +6,14 @@ the ego's strategy is its plan, the opponent's is the prediction. A few hundred 
 thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/models/lmpg_<track>.pt``);
 ``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
 
-**Speed guard** (not in the paper): a learned policy is only approximately optimal, and near R6's hard speed
-limit an approximation error loses the race on the spot. When the policy's plan exceeds the role's limit minus
-``lmpg_guard.margin_mps`` within its first ``lmpg_guard.horizon_s`` (``configs/planner.yaml``), or, for the
-attacker, comes closer to the predicted defender than R3's radius plus ``collision_margin_m``, the plan is
-repaired by the MPC's SQP (the same problem ``mpc_sopt`` solves:
+**Guard** (not in the paper): a learned policy is only approximately optimal, and near a hard rule an
+approximation error loses the race on the spot. When the policy's plan, within its first ``lmpg_guard.horizon_s``
+(``configs/planner.yaml``), exceeds the role's speed limit minus ``margin_mps`` (R6), or, for the attacker, comes
+closer to the predicted defender than R3's radius plus ``collision_margin_m``, or leaves the ``corridor_m`` around
+the centre line (gates, R4; track limit, R5), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves:
 this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
-strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records; it
-can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy.
+strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records (and the
+race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy.
 """
 
 from __future__ import annotations
@@ -86,6 +86,7 @@ class LMPGPlanner:
         self.guard = guard and config.lmpg_guard.enabled
         self.guard_margin = config.lmpg_guard.margin_mps
         self.guard_distance = rules.collision_radius_m + config.lmpg_guard.collision_margin_m
+        self.guard_corridor = config.lmpg_guard.corridor_m
         self._guard_stages = max(1, min(self.model.horizon, round(config.lmpg_guard.horizon_s / self.model.dt)))
         # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
@@ -134,7 +135,7 @@ class LMPGPlanner:
             too_fast = np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)) > limit
             too_close = obs.ego_is_attacker and prediction is not None and np.min(
                 np.linalg.norm(states[1:1 + g, 0:3] - prediction[1:1 + g, 0:3], axis=1)) < self.guard_distance
-            if too_fast or too_close:
+            if too_fast or too_close or self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
                 repaired = self._guard(obs, ego_state, us, prediction)
                 if repaired is not None:
                     us, states, guarded = repaired.us, repaired.xs, True
@@ -143,6 +144,16 @@ class LMPGPlanner:
                     extras={"guarded": guarded})
         self.last = plan
         return plan
+
+    def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
+        """Whether any of ``positions`` (n, 3) is further than ``lmpg_guard.corridor_m`` from the centre line (gates
+        (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
+        s = progress
+        for p in positions:
+            s = self.track.project(p, s)
+            if np.linalg.norm(p - self.track.position(s)) > self.guard_corridor:
+                return True
+        return False
 
     def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
         """The SQP's answer to this step's problem from the policy's strategy, or None if it fails."""
