@@ -327,17 +327,17 @@ def test_zenoh_peer_loss_and_reconnection_are_seen_through_liveliness(tmp_path):
         link = DroneLink(session, ["d0"])
         link.wait_alive(["d0"], 60)
         link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "a fresh estimate")
-        old_seq = link.state["d0"].seq
         t0 = time.monotonic()
         os.kill(first.pid, signal.SIGKILL)
         first.proc.wait()
         link.wait_for(lambda: "d0" not in link.alive, 5, "the liveliness token to disappear")
         lost_s = time.monotonic() - t0
+        restarted_ns = time.monotonic_ns()
         second = start_onboard(group, mesh, "d0", *mav["d0"])      # reconnects to every endpoint of the mesh
         t1 = time.monotonic()
         link.wait_alive(["d0"], 60)
         back_s = time.monotonic() - t1
-        link.wait_states(lambda s: s.seq < old_seq and s.has(P.StateFlag.ESTIMATE_FRESH), 30,
+        link.wait_states(lambda s: s.stamp_ns > restarted_ns and s.has(P.StateFlag.ESTIMATE_FRESH), 30,
                          "fresh estimates from the new process")
         print(f"liveliness lost {lost_s:.3f} s after the kill; back {back_s:.2f} s after the restart")
         assert second.alive()
