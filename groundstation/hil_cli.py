@@ -1,6 +1,8 @@
 """``groundstation race --world hil|live``: run the race with :func:`groundstation.hil_race.run_hil_race` and
 write the same outputs as the fast world (``result.json``, ``trajectories.npz``, ``trajectories.png``), with
-the HIL figures under ``result.json``'s ``hil`` key and every process's log under ``OUT/logs``."""
+the HIL figures under ``result.json``'s ``hil`` key and every process's log under ``OUT/logs``. With ``--record``
+(the default) also ``OUT/race.mcap``: the referee's samples, events and verdict and the raw wire traffic of the
+race (``--view``: the same served live)."""
 
 from __future__ import annotations
 
@@ -13,6 +15,7 @@ def race_hil(args, setup, out: Path, fail) -> int:
     from groundstation.hil_race import HilOptions, RaceAborted, run_hil_race
     from groundstation.outputs import result_dict, summary_table, write_json_atomic
     from groundstation.plots import plot_trajectories
+    from groundstation.recording.commands import race_recorder
     from planners.config import ConfigError
 
     if args.mode != "sync" or args.delay:
@@ -40,8 +43,16 @@ def race_hil(args, setup, out: Path, fail) -> int:
     from sim_hil.execution import ExecutionMode
 
     setup = replace(setup, mode=ExecutionMode("async"))
+    if args.view and args.view_rate not in (None, 0.0):
+        print("groundstation race: note: --view-rate applies to the fast world; a hil or live race is viewed as it "
+              "flies", file=sys.stderr)
+    args.view_rate = 0.0   # the wall clock paces the race: the live view must not (it would hold up the referee)
+    try:
+        recorder, _ = race_recorder(args, out)
+    except (ConfigError, OSError) as exc:
+        return fail(str(exc))
     options = HilOptions(args.world, out, drones, tuple(args.zenoh_connect), args.hil_config, args.onboard_config,
-                         on_tick=tick, zenoh_secure_dir=getattr(args, "zenoh_secure", None))
+                         on_tick=tick, zenoh_secure_dir=getattr(args, "zenoh_secure", None), recorder=recorder)
     wall0 = time.monotonic()
     try:
         outcome = run_hil_race(setup, options)
@@ -55,6 +66,9 @@ def race_hil(args, setup, out: Path, fail) -> int:
         print("groundstation race: interrupted; every drone was told to land and every process was stopped",
               file=sys.stderr)
         return 130
+    finally:
+        if recorder is not None:
+            recorder.close()
     result = result_dict(outcome)
     result["mode"] = "wall_clock"
     result["world"] = args.world
@@ -78,5 +92,7 @@ def race_hil(args, setup, out: Path, fail) -> int:
     if hil["crashes"]:
         print(f"CRASHES: {hil['crashes']}")
     print(f"Stages (s): {hil['timings_s']}; total wall time {time.monotonic() - wall0:.1f} s")
-    print(f"Wrote {out / 'result.json'} and the process logs in {out / 'logs'}")
+    print(f"Wrote {out / 'result.json'} and the process logs in {out / 'logs'}"
+          + (f"; the recording {out / 'race.mcap'} (open it in Foxglove, or: groundstation replay)"
+             if args.record else ""))
     return 0

@@ -16,6 +16,13 @@ groundstation connects to the Zenoh endpoints it is given. Then, the same for bo
 
 The result has the fast world's form (:class:`groundstation.race.RaceOutcome`), with the HIL figures
 (per-process CPU, onboard loop and latency metrics, crashes) in ``hil``.
+
+Recording (``HilOptions.recorder``, a :class:`groundstation.recording.RaceRecorder`): the recipe of
+:class:`groundstation.recording.zenoh_io.ZenohTap`. The recorder gets the setup before any process starts,
+every judged sample from the referee node's thread (its ``on_sample`` hook), and the outcome; a tap on the
+groundstation's session records the wire traffic of the race (mocap, estimates, references, commands, roles,
+the emulator's truth and events) as raw bytes, on the referee's race clock, from ``referee.start()`` (t = 0)
+until every drone has landed. Plans reach the file as the planners publish them: raw ``race/<drone>/reference``.
 """
 
 from __future__ import annotations
@@ -81,6 +88,7 @@ class HilOptions:
     mocap_latency_s: float | None = None
     zenoh_secure_dir: str | None = None         # per-node Zenoh configs with credentials (tools/zenoh_secure.py)
     on_tick: object = None                      # callable(t, referee, link) every second of race time
+    recorder: object = None                     # a RaceRecorder (start/sample/finish, write_raw): records the race
     timings: dict = field(default_factory=dict)
 
 
@@ -106,6 +114,14 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
         raise ValueError(f"{n} players need {n} drone names, got {len(drones)}")
     grid = start_grid(track, wcfg.start, np.random.default_rng(setup.seed), n, setup.swap)
     starts = grid.states[:, 0:3]
+    recorder = options.recorder
+    if recorder is not None:   # metadata (git revision, checkpoints' hashes) before anything runs
+        from groundstation.race import RaceStart
+        from planners.planner_config import load_planner_config
+
+        recorder.start(RaceStart(setup, track, rules, load_planner_config(setup.planner_config), wcfg,
+                                 grid.attacker0, grid.progress.copy(), 1.0 / REFEREE_RATE_HZ))
+        busy0 = getattr(recorder, "busy_s", 0.0)
     out = Path(options.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     timings = options.timings
@@ -118,6 +134,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
         link = DroneLink(session, drones)
         referee = None
         ref_session = None
+        tap = None
         try:
             if options.world == "hil":
                 pads = [DronePlacement(d, (float(s[0]), float(s[1]), 0.0)) for d, s in zip(drones, starts, strict=True)]
@@ -135,7 +152,10 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             group.check_alive()
             listen_r, connect_r = mesh.next()
             ref_session = P.open_session(listen_r, connect_r, mesh.config("groundstation"))
-            referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress)
+            referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress, REFEREE_RATE_HZ,
+                                  on_sample=recorder.sample if recorder is not None else None)
+            if recorder is not None:
+                tap = _tap(session, recorder, referee)
             cpu0 = {c.name: c.cpu_seconds() for c in group.children}
             own0 = time.process_time()   # this process: the referee node's thread and the drone link
             race_wall0 = time.monotonic()
@@ -157,6 +177,8 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             # subscriber or its session is closed: close them on every path, or the interpreter cannot exit.
             if referee is not None:
                 referee.stop()
+            if tap is not None:
+                tap.close()
             crashes = link.crashes()
             link.close()
             for s in (ref_session, session):
@@ -182,7 +204,29 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     outcome.hil = {"world": options.world, "drones": drones, "crashes": crashes, "landed": landed,
                    "cpu_percent": cpu, "exit_codes": codes, "timings_s": dict(timings),
                    "metrics": _read_metrics(out, drones), "planners_started": planners}
+    if recorder is not None:
+        # what recording cost the judging thread (the sample hook, wall s) and what the tap recorded
+        hook_s = getattr(recorder, "busy_s", 0.0) - busy0
+        outcome.hil["recording"] = {"samples": len(referee.log_t), "sample_hook_s": round(hook_s, 4),
+                                    "wire_messages": tap.count}
+        recorder.finish(outcome)
     return outcome
+
+
+#: The referee node's judging rate (Hz), also the recording's sample period.
+REFEREE_RATE_HZ = 100.0
+
+
+def _tap(session, recorder, referee: RefereeNode):
+    """The recorder's tap on the wire protocol's key space, stamped with the referee's race clock (nothing is
+    recorded before ``referee.start()``). The referee's own events are left out: the recorder writes them,
+    decoded, on the same topic (``/race/referee/events``)."""
+    from groundstation.recording.zenoh_io import HIL_KEYS, ZenohTap
+
+    def clock_ns() -> int:
+        return -1 if referee.state is P.RaceState.WAITING else time.monotonic_ns() - referee.race_t0_ns
+
+    return ZenohTap(session, [k for k in HIL_KEYS if k != P.EVENTS_KEY], recorder.write_raw, clock_ns)
 
 
 def _start_planners(group: ProcessGroup, mesh: Mesh, setup: RaceSetup, drones: list[str], progress, out: Path,

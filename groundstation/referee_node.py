@@ -4,10 +4,15 @@ roles (``race/referee/roles``, every tick) and events (``race/referee/events``) 
 
 It runs on its own Zenoh session in a thread of the groundstation process; the race clock is the monotonic
 clock from ``race_t0_ns``. Each drone's last estimate is extrapolated at constant velocity to the tick time.
+
+``on_sample(t, p, v, a, referee, events)`` (optional, e.g. a race recorder's ``sample``) sees every judged tick,
+in the judging thread, after the lock is released and the tick's roles are published: a slow hook delays the
+next tick, never the state callbacks or this tick's roles.
 """
 
 from __future__ import annotations
 
+import sys
 import threading
 import time
 
@@ -21,8 +26,9 @@ from planners.track import Track
 
 class RefereeNode:
     def __init__(self, session, track: Track, rules: Rules, drones: list[str], attacker0: int,
-                 start_progress, rate_hz: float = 100.0):
+                 start_progress, rate_hz: float = 100.0, on_sample=None):
         self.session = session
+        self.on_sample = on_sample
         self.drones = drones
         self.n = len(drones)
         self.referee = Referee(track, rules, attacker0, self.n, start_progress)
@@ -83,29 +89,41 @@ class RefereeNode:
             next_tick += self.period_ns
             if next_tick < now:
                 next_tick = now + self.period_ns
+            sample = None
             with self._lock:
                 states = [self.states[d] for d in self.drones]
                 if any(s is None for s in states):
                     continue
                 if not self.referee.finished:
-                    self._judge(now, states)
+                    sample = self._judge(now, states)
                 elif self.state is P.RaceState.RUNNING:
                     self.state = P.RaceState.FINISHED
                     self.finished_at_ns = now
             self._publish_roles(now)
+            if sample is not None and self.on_sample is not None:
+                t, p, v, a, events = sample
+                try:
+                    self.on_sample(t, p, v, a, self.referee, events)
+                except Exception as exc:  # a failing hook (e.g. a full disk) must not stop the judging
+                    print(f"referee node: on_sample failed, disabled: {exc!r}", file=sys.stderr)
+                    self.on_sample = None
 
-    def _judge(self, now: int, states: list[P.StateEstimate]) -> None:
+    def _judge(self, now: int, states: list[P.StateEstimate]):
+        """Judge one tick; ``(t, p, v, a, events)`` of it."""
         t = (now - self.race_t0_ns) * 1e-9
         p = np.array([s.p + s.v * ((now - s.stamp_ns) * 1e-9) for s in states])
         v = np.array([s.v for s in states])
-        for event in self.referee.update(t, p, v):
+        a = np.array([s.a for s in states])
+        events = self.referee.update(t, p, v)
+        for event in events:
             self._publish_event(event)
         self.log_t.append(t)
         self.log_p.append(p)
         self.log_v.append(v)
-        self.log_a.append(np.array([s.a for s in states]))
+        self.log_a.append(a)
         self.log_progress.append(self.referee.progress.copy())
         self.log_attacker.append(self.referee.attacker)
+        return t, p, v, a, events
 
     def _publish_event(self, event) -> None:
         self._seq += 1

@@ -254,6 +254,42 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     assert ("Winner" in stdout) or ("Draw" in stdout)
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"
+    _check_recording(out / "race.mcap", result)
+
+
+def _replay(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "groundstation.cli", "replay", *args], capture_output=True,
+                          text=True, timeout=120)
+
+
+def _check_recording(path: Path, result: dict) -> None:
+    """The race's recording (``--record`` is the default): replay reads it, re-judging it gives the recorded
+    verdict, and it holds the raw wire traffic (mocap, estimates, references) beside the judged states."""
+    from groundstation.recording.reader import race_data, read_mcap
+
+    info = _replay(str(path), "--info")
+    assert info.returncode == 0, info.stderr[-2000:]
+    judged = _replay(str(path), "--judge")
+    assert judged.returncode == 0, judged.stdout[-2000:] + judged.stderr[-2000:]
+    rec = read_mcap(path)
+    assert rec.complete
+    counts: dict[str, int] = {}
+    for m in rec.messages:
+        counts[m.topic] = counts.get(m.topic, 0) + 1
+    print(f"recording: {path.stat().st_size} bytes, {len(rec.messages)} messages: {counts}")
+    race = race_data(rec)
+    assert race.players == ["mpc_cvel", "mpc_sopt"] and race.result["winner"] == result["winner"]
+    # the judged states are those the race saw (its trajectories.npz), sample for sample
+    log = np.load(path.parent / "trajectories.npz")
+    assert counts["/race/referee/sample"] == len(race.t) == len(log["t"]) > 0
+    assert np.allclose(race.t, log["t"], rtol=0, atol=1e-9) and np.allclose(race.p, log["p"], rtol=0, atol=1e-6)
+    for d in ("d0", "d1"):
+        assert counts[f"/mocap/{d}/pose"] > 0 and counts[f"/race/{d}/state"] > 0 and counts[f"/race/{d}/reference"] > 0
+    poses = [P.MocapPose.decode(m.data) for m in rec.messages if m.topic == "/mocap/d0/pose"]
+    assert all(p is not None for p in poses) and [p.seq for p in poses] == sorted(p.seq for p in poses)
+    # the wire traffic is on the referee's race clock, from its start (t = 0) through the race and the landing
+    wire = [m.log_time_ns for m in rec.messages if m.topic.startswith("/mocap/")]
+    assert 0 <= min(wire) < 0.1e9 and max(wire) > race.t[-1] * 1e9
 
 
 def test_ctrl_c_lands_and_stops_every_process(tmp_path):
