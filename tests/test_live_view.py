@@ -84,3 +84,21 @@ def test_a_websocket_client_receives_the_live_scene(tmp_path):
         assert log_ns == scene.entities[0].timestamp.seconds * 10**9 + scene.entities[0].timestamp.nanos
     times = [log for log, _ in received["/race/referee/sample"]]
     assert times == sorted(times)
+
+
+def test_the_live_view_skips_raw_wire_topics_it_cannot_serve():
+    """A HIL race's recorder also writes the raw wire traffic (schema-less bytes, ``ZenohTap``) to its sinks: the
+    live view leaves those out (a viewer could not decode them) and serves the rest."""
+    from groundstation.recording.config import load_recording_config
+    from groundstation.recording.live import LiveView
+    from groundstation.recording.schemas import SchemaDef, Topic
+
+    view = LiveView(load_recording_config().live, port=0)
+    try:
+        raw = Topic("/mocap/d0/pose", SchemaDef("", "", b"", "zenoh/bytes"))
+        view.write(raw, 0, b"\x01\x02")
+        view.write(raw, 1, b"\x03")
+        view.write(Topic("/notes", SchemaDef("", "", b"", "json")), 2, b"{}")
+        assert view._channels["/mocap/d0/pose"] is None and view._channels["/notes"] is not None
+    finally:
+        view.close()

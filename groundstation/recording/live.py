@@ -39,7 +39,7 @@ class LiveView:
                  port: int | None = None, name: str = "racing-stack race"):
         self._settings = settings
         self._context = foxglove.Context()
-        self._channels: dict[str, foxglove.Channel] = {}
+        self._channels: dict[str, foxglove.Channel | None] = {}
         self._latched_topics = set(latched)
         self._latest: dict[str, tuple[int, bytes]] = {}
         self._lock = threading.Lock()
@@ -55,8 +55,12 @@ class LiveView:
         return self._server.port
 
     def declare(self, topic: Topic) -> None:
-        """Advertise ``topic`` to viewers."""
+        """Advertise ``topic`` to viewers; a topic without a schema (the raw wire traffic of a HIL race, which a
+        viewer could not decode) is not served."""
         if topic.name in self._channels:
+            return
+        if not topic.schema.encoding and topic.schema.message_encoding not in ("", "json"):
+            self._channels[topic.name] = None
             return
         schema = (foxglove.Schema(name=topic.schema.name, encoding=topic.schema.encoding, data=topic.schema.data)
                   if topic.schema.encoding else None)
@@ -65,10 +69,11 @@ class LiveView:
                                                       context=self._context)
 
     def write(self, topic: Topic, t_ns: int, data: bytes) -> None:
-        channel = self._channels.get(topic.name)
-        if channel is None:
+        if topic.name not in self._channels:
             self.declare(topic)
-            channel = self._channels[topic.name]
+        channel = self._channels[topic.name]
+        if channel is None:
+            return
         if topic.name in self._latched_topics:
             with self._lock:
                 self._latest[topic.name] = (t_ns, data)

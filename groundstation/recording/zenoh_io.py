@@ -24,7 +24,9 @@ import zenoh
 ATTACHMENT = struct.Struct("<q")
 #: What a HIL or live race records from the wire protocol's key space (the key table of onboard/protocol.py):
 #: raw mocap, state estimates, references, commands, the referee's roles and events, and (HIL) the
-#: emulator's ground truth with rotor speeds, and its events.
+#: emulator's ground truth with rotor speeds, and its events. A race whose recorder also gets the referee's
+#: samples (``groundstation.hil_race``) leaves out ``race/referee/events``: the recorder writes those, decoded,
+#: on the same topic ``/race/referee/events``, which raw bytes would corrupt.
 HIL_KEYS = ("mocap/*/pose", "race/*/state", "race/*/reference", "race/*/command", "race/referee/roles",
             "race/referee/events", "sim/*/truth", "sim/*/event")
 
