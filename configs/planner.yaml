@@ -46,5 +46,6 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   enabled: true
   margin_mps: 0.125       # repair a plan that comes within this of the role's speed limit (R6), or, as the
   collision_margin_m: 0.1 # attacker, closer to the predicted defender than R3's radius plus this, or further
-  corridor_m: 0.6         # than this from the centre line (gates are 1.6 m wide, the track limit 2 m) ...
+  corridor_m: 0.0         # than this from the centre line (0: off; 0.6 turned lmpg_gen's R4/R5 losses into
+                          # lead-time losses, 5 of 40 wins either way, and cost lmpg 57 % -> 35 % in async) ...
   horizon_s: 0.5          # ... in its first 0.5 s (replanning every 50 ms plus the longest delay flown, 0.3 s)

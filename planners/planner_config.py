@@ -95,7 +95,7 @@ class LMPGGuardSettings:
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
         require(self.horizon_s > 0, "horizon_s", "must be positive")
         require(self.collision_margin_m >= 0, "collision_margin_m", "must be >= 0")
-        require(self.corridor_m > 0, "corridor_m", "must be positive")
+        require(self.corridor_m >= 0, "corridor_m", "must be >= 0 (0: no corridor check)")
 
 
 @dataclass(frozen=True)

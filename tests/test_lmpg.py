@@ -401,9 +401,12 @@ def test_the_shipped_models_load_by_name_and_race_with_their_guard_counted():
 
 
 def test_the_guard_corridor_is_the_distance_to_the_centre_line():
+    from dataclasses import replace
+
     from planners.lmpg.planner import LMPGPlanner, model_path
 
     track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    config = replace(config, lmpg_guard=replace(config.lmpg_guard, corridor_m=0.6))
     planner = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False)
     s = np.linspace(3.0, 4.0, 5)
     normal = np.cross(track.tangent(3.5), [0.0, 0.0, 1.0])

@@ -148,6 +148,8 @@ class LMPGPlanner:
     def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
         """Whether any of ``positions`` (n, 3) is further than ``lmpg_guard.corridor_m`` from the centre line (gates
         (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
+        if self.guard_corridor <= 0:
+            return False
         s = progress
         for p in positions:
             s = self.track.project(p, s)
