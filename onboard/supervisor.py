@@ -13,8 +13,8 @@ control step into a :class:`Setpoint`. Its rules:
   only: no position feedback, descend at ``land_speed_mps`` on the estimated velocity; never fly on it;
 * kill -> motors off at once (a forced disarm), whatever the mode;
 * nothing heard from the flight controller for ``fc_link_timeout_s`` while airborne (its IMU and state are
-  lost) -> ``FC_LINK_LOST``, land on the mocap estimate (commands still go out, paced by the poses); no arming
-  without the link;
+  lost) -> ``FC_LINK_LOST``, land on the mocap estimate (commands still go out, paced by the poses); the flag
+  clears when the link is back, the landing goes on; no arming without the link;
 * landed (the flight controller says on ground for ``landed_confirm_s``) in LAND -> disarm -> OFF.
 
 Pure logic: time and every input are arguments, so it is tested without processes.
@@ -32,8 +32,7 @@ from onboard.protocol import Command, CommandKind, CommandResult, FlightMode, Re
 from onboard.settings import SafetySettings
 
 AIRBORNE_MODES = (FlightMode.TAKEOFF, FlightMode.HOVER, FlightMode.TRACKING, FlightMode.LAND)
-LATCHED = (StateFlag.GEOFENCE | StateFlag.DIVERGED | StateFlag.ESTIMATE_STALE | StateFlag.KILLED
-           | StateFlag.FC_LINK_LOST)
+LATCHED = StateFlag.GEOFENCE | StateFlag.DIVERGED | StateFlag.ESTIMATE_STALE | StateFlag.KILLED
 
 
 class Action(enum.Enum):
@@ -205,6 +204,10 @@ class Supervisor:
                 self.flags |= StateFlag.FC_LINK_LOST
                 if self.mode is not FlightMode.LAND:
                     self._start_land(now, est)
+            elif self.flags & StateFlag.FC_LINK_LOST and self._fc_alive(now):
+                # the link is back (a stalled machine looks like a lost link): keep landing, with the
+                # flight controller's IMU and INDI again
+                self.flags &= ~StateFlag.FC_LINK_LOST
             elif est.fresh and not self.inside(est.p) and not self.flags & StateFlag.GEOFENCE:
                 self.flags |= StateFlag.GEOFENCE
                 if self.mode is not FlightMode.LAND:

@@ -87,7 +87,7 @@ def _events(link: DroneLink, drone: str, kind: P.SimEventKind) -> list[P.SimEven
 def _land_softly(link: DroneLink, drone: str) -> None:
     link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landed", [drone])
     touch = _events(link, drone, P.SimEventKind.TOUCHDOWN)
-    assert touch and touch[-1].value < 1.0
+    assert touch and touch[-1].value < 1.0, (link.events[drone], link.state[drone])
     assert not _events(link, drone, P.SimEventKind.CRASH)
 
 
