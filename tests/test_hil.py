@@ -86,6 +86,9 @@ def _events(link: DroneLink, drone: str, kind: P.SimEventKind) -> list[P.SimEven
 
 def _land_softly(link: DroneLink, drone: str) -> None:
     link.wait_states(lambda s: s.mode is P.FlightMode.OFF, 20, "landed", [drone])
+    # the emulator's event travels on its own Zenoh link: on a loaded machine it may come after the state
+    link.wait_for(lambda: _events(link, drone, P.SimEventKind.TOUCHDOWN) or _events(link, drone, P.SimEventKind.CRASH),
+                  5, f"{drone}'s touchdown event")
     touch = _events(link, drone, P.SimEventKind.TOUCHDOWN)
     assert touch and touch[-1].value < 1.0, (link.events[drone], link.state[drone])
     assert not _events(link, drone, P.SimEventKind.CRASH)
