@@ -8,7 +8,7 @@ network:
     spacing_m: 0.75         # paper: 0.75 m
     world_position: false   # unseen tracks: the arena position means nothing there
 training:
-  epochs: 30
+  epochs: 0                 # Alg. 1 epochs after the warm start (0: the shipped recipe; see docs/results.md)
   episodes_per_epoch: 16
   episode_s: 3.0            # each rollout: 60 planning steps of 50 ms
   start_states_per_epoch: 512  # Alg. 1 stores each episode's random start; we add this many more per epoch
