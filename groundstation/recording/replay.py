@@ -12,6 +12,8 @@
 from __future__ import annotations
 
 import math
+import signal
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -257,36 +259,55 @@ def publish(rec: Recording, options: PublishOptions, connect: Sequence[str], lis
                                                                                  channel.message_encoding)
         encodings[channel.topic] = f"{enc};{schema.name}" if schema is not None and schema.name else enc
     sent = 0
-    with open_session(listen=list(listen), connect=list(connect)) as session:
-        publishers = {}
-        for topic in dict.fromkeys(m.topic for m in messages):
-            publishers[topic] = session.declare_publisher(
-                topic_key(topic, key_prefix), encoding=zenoh.Encoding(encodings.get(topic) or "zenoh/bytes"),
-                congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
-        deadline = time.monotonic() + wait_for_subscriber_s
-        while time.monotonic() < deadline and not any(p.matching_status.matching for p in publishers.values()):
-            time.sleep(0.01)
-        t0 = messages[0].log_time_ns
-        while True:
-            wall0 = time.perf_counter()
-            for m in messages:
-                _sleep_until(wall0 + (m.log_time_ns - t0) * 1e-9 / options.rate)
-                publishers[m.topic].put(m.data, attachment=ATTACHMENT.pack(m.log_time_ns))
-                sent += 1
-                if on_message is not None:
-                    on_message(sent)
-            if not options.loop:
-                break
-        for p in publishers.values():
-            p.undeclare()
+    # Ctrl-C sets a flag that the loop checks between messages, instead of raising inside a Zenoh call: an
+    # interrupted put or a session closed under it could hang the exit (seen with --loop under load).
+    stop = threading.Event()
+    previous = None
+    if threading.current_thread() is threading.main_thread():
+        previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
+    try:
+        with open_session(listen=list(listen), connect=list(connect)) as session:
+            publishers = {}
+            for topic in dict.fromkeys(m.topic for m in messages):
+                publishers[topic] = session.declare_publisher(
+                    topic_key(topic, key_prefix), encoding=zenoh.Encoding(encodings.get(topic) or "zenoh/bytes"),
+                    congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
+            deadline = time.monotonic() + wait_for_subscriber_s
+            while time.monotonic() < deadline and not any(p.matching_status.matching for p in publishers.values()):
+                if stop.wait(0.01):
+                    break
+            t0 = messages[0].log_time_ns
+            while not stop.is_set():
+                wall0 = time.perf_counter()
+                for m in messages:
+                    if not _sleep_until(wall0 + (m.log_time_ns - t0) * 1e-9 / options.rate, stop):
+                        break
+                    publishers[m.topic].put(m.data, attachment=ATTACHMENT.pack(m.log_time_ns))
+                    sent += 1
+                    if on_message is not None:
+                        on_message(sent)
+                if not options.loop:
+                    break
+            for p in publishers.values():
+                p.undeclare()
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGINT, previous)
+    if stop.is_set():
+        raise KeyboardInterrupt
     return sent
 
 
-def _sleep_until(when: float) -> None:
+def _sleep_until(when: float, stop: threading.Event) -> bool:
     """Sleep to ``when`` (perf_counter seconds): the OS sleep for all but the last half millisecond, which
-    is waited out on the clock."""
+    is waited out on the clock. False if ``stop`` was set meanwhile."""
     while True:
+        if stop.is_set():
+            return False
         left = when - time.perf_counter()
         if left <= 0:
-            return
-        time.sleep(left - 5e-4 if left > 1e-3 else 0)
+            return True
+        if left > 1e-3:
+            stop.wait(left - 5e-4)
+        else:
+            time.sleep(0)
