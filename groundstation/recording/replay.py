@@ -12,7 +12,9 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
+import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
@@ -239,6 +241,9 @@ def selection(rec: Recording, options: PublishOptions) -> list:
     return sorted(chosen, key=lambda m: m.log_time_ns)  # stable: file order among equal times
 
 
+STOP_GRACE_S = 2.0  # after Ctrl-C, how long the publishing thread may take to close its session
+
+
 def publish(rec: Recording, options: PublishOptions, connect: Sequence[str], listen: Sequence[str] = (),
             key_prefix: str = "", wait_for_subscriber_s: float = 0.0,
             on_message: Callable[[int], None] | None = None) -> int:
@@ -258,44 +263,65 @@ def publish(rec: Recording, options: PublishOptions, connect: Sequence[str], lis
         enc = {"protobuf": "application/protobuf", "json": "application/json"}.get(channel.message_encoding,
                                                                                  channel.message_encoding)
         encodings[channel.topic] = f"{enc};{schema.name}" if schema is not None and schema.name else enc
-    sent = 0
-    # Ctrl-C sets a flag that the loop checks between messages, instead of raising inside a Zenoh call: an
-    # interrupted put or a session closed under it could hang the exit (seen with --loop under load).
+    # Ctrl-C sets a flag that the loop checks between messages. The loop runs in a worker thread so that the
+    # main thread stays free to take the signal: a put can block (congestion control BLOCK towards a subscriber
+    # that just went away), and a handler never runs while the main thread is inside a native call.
     stop = threading.Event()
+    sent = [0]
+    failure: list[BaseException] = []
+
+    def run() -> None:
+        try:
+            with open_session(listen=list(listen), connect=list(connect)) as session:
+                publishers = {}
+                for topic in dict.fromkeys(m.topic for m in messages):
+                    publishers[topic] = session.declare_publisher(
+                        topic_key(topic, key_prefix), encoding=zenoh.Encoding(encodings.get(topic) or "zenoh/bytes"),
+                        congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
+                deadline = time.monotonic() + wait_for_subscriber_s
+                while time.monotonic() < deadline and not any(p.matching_status.matching
+                                                              for p in publishers.values()):
+                    if stop.wait(0.01):
+                        break
+                t0 = messages[0].log_time_ns
+                while not stop.is_set():
+                    wall0 = time.perf_counter()
+                    for m in messages:
+                        if not _sleep_until(wall0 + (m.log_time_ns - t0) * 1e-9 / options.rate, stop):
+                            break
+                        publishers[m.topic].put(m.data, attachment=ATTACHMENT.pack(m.log_time_ns))
+                        sent[0] += 1
+                        if on_message is not None:
+                            on_message(sent[0])
+                    if not options.loop:
+                        break
+                for p in publishers.values():
+                    p.undeclare()
+        except BaseException as exc:  # handed to the caller's thread
+            failure.append(exc)
+
+    worker = threading.Thread(target=run, name="replay-publish", daemon=True)
     previous = None
     if threading.current_thread() is threading.main_thread():
         previous = signal.signal(signal.SIGINT, lambda *_: stop.set())
     try:
-        with open_session(listen=list(listen), connect=list(connect)) as session:
-            publishers = {}
-            for topic in dict.fromkeys(m.topic for m in messages):
-                publishers[topic] = session.declare_publisher(
-                    topic_key(topic, key_prefix), encoding=zenoh.Encoding(encodings.get(topic) or "zenoh/bytes"),
-                    congestion_control=zenoh.CongestionControl.BLOCK, express=True)  # no batching delay
-            deadline = time.monotonic() + wait_for_subscriber_s
-            while time.monotonic() < deadline and not any(p.matching_status.matching for p in publishers.values()):
-                if stop.wait(0.01):
-                    break
-            t0 = messages[0].log_time_ns
-            while not stop.is_set():
-                wall0 = time.perf_counter()
-                for m in messages:
-                    if not _sleep_until(wall0 + (m.log_time_ns - t0) * 1e-9 / options.rate, stop):
-                        break
-                    publishers[m.topic].put(m.data, attachment=ATTACHMENT.pack(m.log_time_ns))
-                    sent += 1
-                    if on_message is not None:
-                        on_message(sent)
-                if not options.loop:
-                    break
-            for p in publishers.values():
-                p.undeclare()
+        worker.start()
+        while worker.is_alive() and not stop.is_set():
+            worker.join(0.05)
+        if stop.is_set():
+            worker.join(STOP_GRACE_S)
+            if worker.is_alive():  # stuck in a put: the session cannot be closed from here, so leave at once
+                print(f"interrupted; published {sent[0]} messages (a Zenoh put did not return within "
+                      f"{STOP_GRACE_S} s: exiting without closing the session)", file=sys.stderr, flush=True)
+                sys.stdout.flush()
+                os._exit(0)
+            raise KeyboardInterrupt
     finally:
         if previous is not None:
             signal.signal(signal.SIGINT, previous)
-    if stop.is_set():
-        raise KeyboardInterrupt
-    return sent
+    if failure:
+        raise failure[0]
+    return sent[0]
 
 
 def _sleep_until(when: float, stop: threading.Event) -> bool:
