@@ -9,8 +9,9 @@ groundstation connects to the Zenoh endpoints it is given. Then, the same for bo
    there;
 3. wait for the planners' liveliness (each announces itself after a warm-up solve), start the referee node:
    its roles say RUNNING and the planners race, each publishing its plans when it is done;
-4. the race ends when the referee says so (R7, R8, a violation), or when a drone crashes or leaves the race
-   (its safety took over), or at the rules' time limit;
+4. the race ends when the referee says so (R7, R8, a violation; rule NP when a planner hangs or dies and its
+   drone's last reference runs out), or when a drone crashes, leaves the race (its safety took over) or loses
+   its liveliness token, when another process dies, or at the rules' time limit;
 5. land everyone, stop every process this groundstation started (also on Ctrl-C and on errors: the
    :class:`groundstation.processes.ProcessGroup` context), collect their metrics.
 
@@ -153,7 +154,8 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             listen_r, connect_r = mesh.next()
             ref_session = P.open_session(listen_r, connect_r, mesh.config("groundstation"))
             referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress, REFEREE_RATE_HZ,
-                                  on_sample=recorder.sample if recorder is not None else None)
+                                  on_sample=recorder.sample if recorder is not None else None,
+                                  no_plan_timeout_s=wcfg.no_plan_timeout_s)
             if recorder is not None:
                 tap = _tap(session, recorder, referee)
             cpu0 = {c.name: c.cpu_seconds() for c in group.children}
@@ -297,8 +299,13 @@ def _watch(link: DroneLink, referee: RefereeNode, drones: list[str], group: Proc
                 referee.finish(f"{d} left the race (mode {st.mode.name}, flags {st.flags!r})")
             if d not in link.alive:          # its liveliness token is gone: the drone's Zenoh peer is lost
                 referee.finish(f"{d} lost (its liveliness token disappeared)")
-        if _dead(group):
-            referee.finish("a process died: " + ", ".join(c.name for c in group.children if not c.alive()))
+        dead = [c.name for c in group.children if not c.alive()]
+        for i, d in enumerate(drones):   # a dead planner: its drone flies its last reference out, rule NP decides
+            if f"planner-{d}" in dead:
+                dead.remove(f"planner-{d}")
+                referee.planner_lost(i)
+        if dead:
+            referee.finish("a process died: " + ", ".join(dead))
         if time.monotonic() > deadline:
             referee.finish("wall-clock limit")
         if options.on_tick is not None and time.monotonic() >= next_tick:

@@ -109,12 +109,14 @@ class ProcessGroup:
                                    f"{child.proc.returncode}:\n{child.log_tail()}")
 
     def stop(self, child: Child) -> int | None:
-        """SIGINT, SIGTERM, SIGKILL in turn until the child is gone; its exit code."""
+        """SIGINT, SIGTERM, SIGKILL in turn until the child is gone; its exit code. A stopped child (SIGSTOP,
+        a debugger) gets SIGCONT after each signal, or it would sit on SIGINT and SIGTERM until the SIGKILL."""
         for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGKILL):
             if child.proc.poll() is not None:
                 break
             with contextlib.suppress(ProcessLookupError):
                 child.proc.send_signal(sig)
+                child.proc.send_signal(signal.SIGCONT)
             with contextlib.suppress(subprocess.TimeoutExpired):
                 child.proc.wait(timeout=self.stop_timeout_s)
         return child.proc.wait()
@@ -127,6 +129,7 @@ class ProcessGroup:
             if child.alive():
                 with contextlib.suppress(ProcessLookupError):
                     child.proc.send_signal(signal.SIGINT)
+                    child.proc.send_signal(signal.SIGCONT)
         deadline = time.monotonic() + self.stop_timeout_s
         for child in reversed(self.children):
             with contextlib.suppress(subprocess.TimeoutExpired):

@@ -5,6 +5,13 @@ roles (``race/referee/roles``, every tick) and events (``race/referee/events``) 
 It runs on its own Zenoh session in a thread of the groundstation process; the race clock is the monotonic
 clock from ``race_t0_ns``. Each drone's last estimate is extrapolated at constant velocity to the tick time.
 
+Rule NP, as in the fast world (:func:`groundstation.race.run_race`): the node also listens to every drone's
+``race/<drone>/reference``; once a drone has flown a planner reference, a drone whose latest reference ran out
+(its ``t_end_ns``, on the race clock the planners stamp with) ``no_plan_timeout_s`` ago loses the race — a
+planner that hangs or dies leaves its drone hovering on the onboard safety, and the race ends with the verdict
+"no valid plan". References published before the race started (``t0_ns`` before ``race_t0_ns``: the
+groundstation's transfers to the start) do not count.
+
 ``on_sample(t, p, v, a, referee, events)`` (optional, e.g. a race recorder's ``sample``) sees every judged tick,
 in the judging thread, after the lock is released and the tick's roles are published: a slow hook delays the
 next tick, never the state callbacks or this tick's roles.
@@ -26,7 +33,7 @@ from planners.track import Track
 
 class RefereeNode:
     def __init__(self, session, track: Track, rules: Rules, drones: list[str], attacker0: int,
-                 start_progress, rate_hz: float = 100.0, on_sample=None):
+                 start_progress, rate_hz: float = 100.0, on_sample=None, no_plan_timeout_s: float | None = None):
         self.session = session
         self.on_sample = on_sample
         self.drones = drones
@@ -37,6 +44,11 @@ class RefereeNode:
         self.states: dict[str, P.StateEstimate | None] = dict.fromkeys(drones)
         self._dec = P.Decoder(P.StateEstimate)
         self._subs = [session.declare_subscriber(P.state_key(d), self._on_state(d)) for d in drones]
+        self.no_plan_timeout_ns = None if no_plan_timeout_s is None else round(no_plan_timeout_s * 1e9)
+        self.plan_end_ns: dict[str, int | None] = dict.fromkeys(drones)   # race clock; None: no plan yet
+        self._ref_dec = P.Decoder(P.Reference)
+        if self.no_plan_timeout_ns is not None:
+            self._subs += [session.declare_subscriber(P.reference_key(d), self._on_reference(d)) for d in drones]
         self._roles = P.fast_publisher(session, P.ROLES_KEY)
         self._events = P.reliable_publisher(session, P.EVENTS_KEY)
         self._seq = 0
@@ -59,6 +71,24 @@ class RefereeNode:
                 with self._lock:
                     self.states[drone] = msg
         return callback
+
+    def _on_reference(self, drone: str):
+        def callback(sample) -> None:
+            ref = self._ref_dec(sample.payload.to_bytes())
+            if ref is None or self.state is P.RaceState.WAITING or ref.t0_ns < self.race_t0_ns:
+                return
+            with self._lock:
+                end = self.plan_end_ns[drone]
+                self.plan_end_ns[drone] = ref.t_end_ns if end is None else max(end, ref.t_end_ns)
+        return callback
+
+    def planner_lost(self, player: int) -> None:
+        """``player``'s planner process died: its latest reference is its last. If it never published one, it
+        ran out now (rule NP then ends the race ``no_plan_timeout_s`` later)."""
+        with self._lock:
+            d = self.drones[player]
+            if self.plan_end_ns[d] is None:
+                self.plan_end_ns[d] = time.monotonic_ns()
 
     def start(self) -> None:
         """Start the race clock now and judge in a background thread."""
@@ -115,6 +145,12 @@ class RefereeNode:
         v = np.array([s.v for s in states])
         a = np.array([s.a for s in states])
         events = self.referee.update(t, p, v)
+        if self.no_plan_timeout_ns is not None:
+            for i, d in enumerate(self.drones):
+                end = self.plan_end_ns[d]
+                if end is not None and now - end >= self.no_plan_timeout_ns:
+                    events += self.referee.no_valid_plan(
+                        t, i, f"{d}: no valid plan for {(now - end) * 1e-9:.2f} s (its last reference ran out)")
         for event in events:
             self._publish_event(event)
         self.log_t.append(t)

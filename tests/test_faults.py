@@ -273,37 +273,50 @@ def test_onboard_cpu_starvation_counts_overruns_and_safety_still_triggers(tmp_pa
     assert metrics["overruns"] >= 40            # at least one per stop, 60 stops
 
 
-def test_a_planner_killed_mid_race_ends_it_with_a_reason_and_everyone_lands(tmp_path):
-    """SIGKILL one planner process in a two-drone HIL race: the groundstation ends the race with the reason
-    recorded, lands both drones (the orphaned one hovered at its last reference's end meanwhile), nothing
-    crashes, every process is gone."""
+@pytest.mark.parametrize(("fault", "players"), [("killed", 1), ("hung", 1), ("hung", 2)])
+def test_a_planner_killed_or_hung_mid_race_ends_it_with_a_reason_and_everyone_lands(tmp_path, fault, players):
+    """SIGKILL (killed) or SIGSTOP (hung: alive, silent) player 0's planner process mid-race in a HIL time trial
+    or a two-drone race (player 0 is the starting attacker): its drone flies its last reference to the end and
+    hovers there (the onboard's safety), and the referee's rule NP (no valid plan for world.yaml's
+    no_plan_timeout_s) ends the race: player 0 loses. In the two-drone race its drone may meet the defender
+    while it flies that last plan blind: then R3 (the attacker's fault) ends it first, and player 0 loses all
+    the same. All drones land, nothing crashes, every process is gone (a stopped one too)."""
     from tests.test_hil import _emulator_events, _race_cli
 
     out = tmp_path / "race"
-    proc = _race_cli(out)
+    proc = _race_cli(out, *(["--players", "mpc_cvel"] if players == 1 else []))
+    sig = signal.SIGKILL if fault == "killed" else signal.SIGSTOP
     try:
         deadline = time.monotonic() + 120
-        killed = False
-        while time.monotonic() < deadline and not killed and proc.poll() is None:
-            log = out / "logs" / "planner-d1.log"
+        hit = False
+        while time.monotonic() < deadline and not hit and proc.poll() is None:
+            log = out / "logs" / "planner-d0.log"
             if log.exists() and "racing" in log.read_text():      # the planner saw the race start
                 time.sleep(0.3)
-                pids = _pids_mentioning(str(out / "planner-d1-metrics.json"))
+                pids = _pids_mentioning(str(out / "planner-d0-metrics.json"))
                 if pids and proc.poll() is None:
-                    os.kill(pids[0], signal.SIGKILL)
-                    killed = True
+                    os.kill(pids[0], sig)
+                    hit = True
             time.sleep(0.1)
         _, stderr = proc.communicate(timeout=120)
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
-    assert killed and proc.returncode == 0, stderr[-3000:]
+        for pid in _pids_mentioning(str(out)):          # a planner the groundstation failed to stop
+            os.kill(pid, signal.SIGKILL)
+    assert hit and proc.returncode == 0, stderr[-3000:]
     result = json.loads((out / "result.json").read_text())
-    reasons = " ".join(e["detail"] for e in result["events"] if e["kind"] == "finish")
-    print(f"verdict: {result['reason']}; finish: {reasons}")
-    assert result["reason"] and reasons
+    print(f"{fault}, {players} player(s): verdict {result['reason']} (winner {result['winner']}); "
+          f"violations {result['violations']}")
+    first = result["violations"][0]
+    if players == 1:
+        assert result["reason"] == "violation" and first["rule"] == "NP" and first["player"] == 0
+    else:
+        assert result["winner"] == 1 and first["player"] == 0 and first["rule"] in ("NP", "R3")
+        assert result["reason"] == {"NP": "opponent_no_valid_plan", "R3": "opponent_collision"}[first["rule"]]
     assert result["hil"]["crashes"] == {} and all(result["hil"]["landed"].values())
+    assert len(result["hil"]["landed"]) == players
     assert not _emulator_events(out, "crash")
     assert not _pids_mentioning(str(out))
 
