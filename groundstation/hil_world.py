@@ -28,7 +28,8 @@ class DronePlacement:
 class Mesh:
     """Zenoh endpoints handed out so far; ``next()`` gives a new node its listen and connect lists.
     ``secure_dir``: a folder of per-node configs with credentials (``tools/zenoh_secure.py``); ``config(name)``
-    is the file node ``name`` opens its session with (None: the stack's default peer config)."""
+    is the file node ``name`` opens its session with (None: the stack's default peer config). A folder with
+    certificates (``--tls``: it holds ``ca.pem``) makes the endpoints ``tls/127.0.0.1:PORT``."""
 
     endpoints: list[str] = field(default_factory=list)
     secure_dir: Path | None = None
@@ -48,7 +49,8 @@ class Mesh:
 
     def next(self) -> tuple[list[str], list[str]]:
         (port,) = free_ports(1)
-        mine = P.loopback_endpoint(port)
+        tls = self.secure_dir is not None and (Path(self.secure_dir) / "ca.pem").is_file()
+        mine = P.loopback_endpoint(port, "tls" if tls else "tcp")
         connect = list(self.endpoints)
         self.endpoints.append(mine)
         return [mine], connect

@@ -649,8 +649,9 @@ class Decoder:
 ZENOH_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "zenoh" / "peer.json5"
 
 
-def loopback_endpoint(port: int) -> str:
-    return f"tcp/127.0.0.1:{int(port)}"
+def loopback_endpoint(port: int, scheme: str = "tcp") -> str:
+    """``tcp/127.0.0.1:PORT``; ``scheme`` ``tls`` with the secure configs of ``tools/zenoh_secure.py --tls``."""
+    return f"{scheme}/127.0.0.1:{int(port)}"
 
 
 def open_session(listen: list[str] | tuple[str, ...] = (), connect: list[str] | tuple[str, ...] = (),
