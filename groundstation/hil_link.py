@@ -23,6 +23,7 @@ class DroneLink:
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self.state: dict[str, P.StateEstimate | None] = dict.fromkeys(self.drones)
+        self.heard_ns: dict[str, int | None] = dict.fromkeys(self.drones)   # this computer's clock at receipt
         self.truth: dict[str, P.SimTruth | None] = dict.fromkeys(self.drones)
         self.truth_log: dict[str, list[P.SimTruth]] = defaultdict(list)
         self.events: dict[str, list[P.SimEvent]] = defaultdict(list)
@@ -50,6 +51,7 @@ class DroneLink:
             with self._cond:
                 if kind == "state":
                     self.state[drone] = msg
+                    self.heard_ns[drone] = time.monotonic_ns()
                 elif kind == "truth":
                     self.truth[drone] = msg
                     if self.record_truth:
@@ -115,6 +117,11 @@ class DroneLink:
 
     def inject_fault(self, drone: str, kind: P.FaultKind, duration_s: float) -> None:
         self._fault_pubs[drone].put(P.SimFault(time.monotonic_ns(), kind, duration_s).encode())
+
+    def silent_s(self, drone: str) -> float | None:
+        """Seconds since this drone's latest state arrived (None: never heard)."""
+        heard = self.heard_ns[drone]
+        return None if heard is None else (time.monotonic_ns() - heard) * 1e-9
 
     def crashes(self) -> dict[str, float]:
         with self._lock:

@@ -63,10 +63,12 @@ class HilRaceSettings:
     stage_timeout_s: float
     process_stop_timeout_s: float
     planner_nice: int
+    state_timeout_s: float
 
     def __post_init__(self):
         for name in ("takeoff_height_m", "goto_speed_mps", "start_tolerance_m", "start_speed_mps",
-                     "land_timeout_s", "startup_timeout_s", "stage_timeout_s", "process_stop_timeout_s"):
+                     "land_timeout_s", "startup_timeout_s", "stage_timeout_s", "process_stop_timeout_s",
+                     "state_timeout_s"):
             require(getattr(self, name) > 0, name, "must be positive")
         require(-20 <= self.planner_nice <= 19, "planner_nice", "must be in -20..19")
 
@@ -162,7 +164,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             own0 = time.process_time()   # this process: the referee node's thread and the drone link
             race_wall0 = time.monotonic()
             referee.start()
-            _watch(link, referee, drones, group, rules, options)
+            _watch(link, referee, drones, group, rules, options, settings)
             race_wall = time.monotonic() - race_wall0
             cpu = {c.name: _cpu_percent(cpu0.get(c.name), c.cpu_seconds(), race_wall) for c in group.children}
             cpu["groundstation"] = _cpu_percent(own0, time.process_time(), race_wall)
@@ -285,8 +287,10 @@ def _to_start(link: DroneLink, drones: list[str], starts: np.ndarray, s: HilRace
     group.check_alive()
 
 
-def _watch(link: DroneLink, referee: RefereeNode, drones: list[str], group: ProcessGroup, rules, options) -> None:
-    """Until the race ends: the referee's verdict, a crash, a drone that left the race, a dead process."""
+def _watch(link: DroneLink, referee: RefereeNode, drones: list[str], group: ProcessGroup, rules, options,
+           settings: HilRaceSettings) -> None:
+    """Until the race ends: the referee's verdict, a crash, a drone that left the race or went silent (no state
+    for ``state_timeout_s``: a cut link is seen long before Zenoh's lease expires), a dead process."""
     deadline = time.monotonic() + rules.max_race_time_s + 10.0
     next_tick = time.monotonic()
     while not referee.finished:
@@ -299,6 +303,9 @@ def _watch(link: DroneLink, referee: RefereeNode, drones: list[str], group: Proc
                 referee.finish(f"{d} left the race (mode {st.mode.name}, flags {st.flags!r})")
             if d not in link.alive:          # its liveliness token is gone: the drone's Zenoh peer is lost
                 referee.finish(f"{d} lost (its liveliness token disappeared)")
+            silent = link.silent_s(d)        # the referee must not judge (extrapolate) a stale state for long
+            if silent is not None and silent > settings.state_timeout_s:
+                referee.finish(f"{d} lost (no state for {silent:.2f} s)")
         dead = [c.name for c in group.children if not c.alive()]
         for i, d in enumerate(drones):   # a dead planner: its drone flies its last reference out, rule NP decides
             if f"planner-{d}" in dead:

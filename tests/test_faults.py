@@ -362,3 +362,69 @@ def test_zenoh_peer_loss_and_reconnection_are_seen_through_liveliness(tmp_path):
         group.stop_all()
         session.close()
     assert not _pids_mentioning(str(tmp_path))
+
+
+def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands_itself(tmp_path):
+    """``groundstation race --world live`` reaches its drone through a TCP relay that the test then freezes
+    mid-race: a silent partition, both processes alive, no bytes through. The groundstation hears no state
+    for hil.yaml's state_timeout_s (long before its Zenoh lease expires), ends the race with "d0 lost" and
+    exits cleanly; the drone, cut off from its planner, flies its last reference out, hovers and lands on its
+    own (seen by the test's own session, which is not behind the relay), without a crash."""
+    import zenoh
+
+    from groundstation.processes import free_ports
+    from tests.tcp_proxy import TcpProxy
+
+    lease_s = float(zenoh.Config.from_file(str(P.ZENOH_CONFIG)).get_json("transport/link/tx/lease")) / 1000.0
+    group = ProcessGroup(tmp_path / "drones", stop_timeout_s=3.0)
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    link = proxy = gs = None
+    try:
+        start_hil(group, mesh, [DronePlacement("d0", (-0.71, -0.86, 0.0))], 0, metrics_dir=tmp_path)
+        emulator_ep, onboard_ep = mesh.endpoints[1], mesh.endpoints[2]
+        (relay_port,) = free_ports(1)
+        proxy = TcpProxy(relay_port, int(onboard_ep.rsplit(":", 1)[1]))
+        link = DroneLink(session, ["d0"])
+        link.wait_alive(["d0"], 60)
+        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "fresh estimates")
+        out = tmp_path / "race"
+        gs = subprocess.Popen([sys.executable, "-m", "groundstation.cli", "race", "--world", "live", "--players",
+                               "mpc_cvel", "--laps", "3", "--drones", "d0", "--out", str(out), "--quiet",
+                               "--zenoh-connect", emulator_ep, "--zenoh-connect", P.loopback_endpoint(relay_port)],
+                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, start_new_session=True,
+                              preexec_fn=_default_sigint)
+        log = out / "logs" / "planner-d0.log"
+        link.wait_for(lambda: (log.exists() and "racing" in log.read_text()) or gs.poll() is not None, 120,
+                      "the race to start")
+        assert gs.poll() is None, gs.stderr.read()[-3000:]
+        time.sleep(1.0)
+        assert link.state["d0"].mode is P.FlightMode.TRACKING
+        proxy.freeze()
+        cut = time.monotonic()
+        link.wait_for(lambda: link.state["d0"].has(P.StateFlag.REFERENCE_LOST), 5, "d0 to lose its reference")
+        lost_ref_s = time.monotonic() - cut
+        link.wait_for(lambda: link.state["d0"].mode is P.FlightMode.OFF, 30, "d0 to land on its own")
+        landed_s = time.monotonic() - cut
+        _, stderr = gs.communicate(timeout=60)
+        assert gs.returncode == 0, stderr[-3000:]
+    finally:
+        if gs is not None and gs.poll() is None:
+            os.killpg(gs.pid, signal.SIGKILL)
+            gs.wait()
+        if proxy is not None:
+            proxy.close()
+        if link is not None:
+            link.close()
+        group.stop_all()
+        session.close()
+    result = json.loads((out / "result.json").read_text())
+    finish = [e for e in result["events"] if e["kind"] == "finish"]
+    print(f"partition: reference lost after {lost_ref_s:.2f} s, landed {landed_s:.1f} s after the cut; "
+          f"groundstation: {finish[0]['detail']!r} at race t {finish[0]['t']:.2f} s (lease {lease_s:.1f} s)")
+    assert "d0 lost" in finish[0]["detail"]
+    assert result["hil"]["landed"] == {"d0": False}         # it could not see the landing ...
+    assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]  # ... it was soft
+    time.sleep(0.5)                                          # the planners' parent-death signal
+    assert not _pids_mentioning(str(tmp_path))
