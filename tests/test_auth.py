@@ -285,7 +285,7 @@ def test_access_control_roles_both_link_directions(tmp_path):
         got_d0, got_gs = Counter(at_d0), Counter(at_gs)
         foreign = sum(v for (_, who), v in (got_d0 + got_gs).items() if who == b"planner-d1")
         print(f"at d0: {dict(got_d0)}; at the groundstation: {dict(got_gs)}; alive: {sorted(alive)}; "
-              f"planner-d1 sent {6 * n} puts and 2 tokens, delivered {foreign}")
+              f"planner-d1 sent {6 * n} puts on other roles' keys (and d1's token), received {foreign}")
         assert got_d0 == {(P.command_key("d0"), b"gs"): n, (P.reference_key("d0"), b"planner-d0"): n}
         assert got_gs == {(P.state_key("d0"), b"d0"): n, (P.reference_key("d0"), b"planner-d0"): n,
                           (P.command_key("d0"), b"gs"): n}                   # its own puts reach it locally
