@@ -18,7 +18,7 @@ $(VENV)/.bootstrapped: pyproject.toml
 .venv: $(VENV)/.bootstrapped
 
 race: $(VENV)/.bootstrapped
-	$(VENV)/bin/groundstation race --players lmpg mpc_sopt --track lemniscate --speed high --mode sync --seed 1 --out runs/make-race
+	$(VENV)/bin/groundstation race --players lmpg mpc_sopt --track lemniscate --speed high --seed 1 --out runs/make-race
 
 test: $(VENV)/.bootstrapped
 	$(PY) -m pytest -q

@@ -38,5 +38,7 @@ groundstation:
   stage_timeout_s: 30.0          # takeoff and transfer each
   process_stop_timeout_s: 5.0    # SIGINT -> wait -> SIGTERM -> wait -> SIGKILL
   planner_nice: -10              # planner processes' niceness (negative: ahead of other work on the machine)
-  state_timeout_s: 0.3           # racing, a drone whose state (100 Hz) has not arrived for this long is lost:
-                                 # the race ends (the referee would judge a stale, extrapolated state)
+  state_timeout_s: 1.0           # racing, a drone whose state (100 Hz) has not arrived for this long is lost:
+                                 # the race ends (the referee would judge a stale, extrapolated state). Zenoh's
+                                 # lease alone takes 10 s; 0.3 s ended a race here at load 5 (the groundstation
+                                 # process starved behind the planners at nice -10)

@@ -58,18 +58,21 @@ def build_parser() -> argparse.ArgumentParser:
                       help="one or two planner names (first = player 0, the starting attacker unless --swap)")
     race.add_argument("--track", default="lemniscate", help="track name (configs/tracks) or path to a track file")
     race.add_argument("--speed", default="high", help="speed setting: low, high, or a rules file")
-    race.add_argument("--mode", default="sync", choices=["sync", "delay", "async"], help="execution mode")
+    race.add_argument("--mode", default=None, choices=["sync", "delay", "async"],
+                      help="fast world: execution mode (default sync)")
     race.add_argument("--delay", action="append", default=[], metavar="P=SECONDS",
-                      help="delay mode: player P's plans apply SECONDS late (P: index or planner name)")
-    race.add_argument("--compute-scale", type=float, default=1.0,
-                      help="async mode: multiply measured compute times (emulate slower hardware)")
+                      help="fast world, delay mode: player P's plans apply SECONDS late (P: index or planner name)")
+    race.add_argument("--compute-scale", type=float, default=None,
+                      help="fast world, async mode: multiply measured compute times (emulate slower hardware)")
     race.add_argument("--laps", type=int, default=None, help="laps to race (default: the rules', 5)")
     race.add_argument("--seed", type=int, default=0, help="seed of the start draw and noise")
     race.add_argument("--swap", action="store_true", help="exchange the players' roles and start positions")
-    race.add_argument("--noise", type=float, default=None, help="jerk input noise std, m/s^3 (default: config)")
-    race.add_argument("--world", default="fast", choices=["fast", "hil", "live"],
-                      help="fast: point masses on a simulated clock; hil: emulator + onboard processes on the "
-                           "wall clock over Zenoh/MAVLink; live: drones and mocap already running")
+    race.add_argument("--noise", type=float, default=None,
+                      help="fast world: jerk input noise std, m/s^3 (default: config)")
+    race.add_argument("--world", default="hil", choices=["fast", "hil", "live"],
+                      help="hil (default): emulator + onboard processes on the wall clock over Zenoh/MAVLink; "
+                           "fast: point masses on a simulated clock (--mode); live: drones and mocap already "
+                           "running")
     race.add_argument("--drones", nargs="+", default=None, metavar="NAME",
                       help="hil/live: drone names per player (default d0 d1)")
     race.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
@@ -230,18 +233,26 @@ def _race(args) -> int:
                     "(or lmpg@CHECKPOINT)")
     if len(args.players) > 2:
         return fail(f"a race has one or two players, got {len(args.players)}")
+    fast_only = [flag for flag, value in (("--mode", args.mode), ("--delay", args.delay or None),
+                                          ("--compute-scale", args.compute_scale), ("--noise", args.noise))
+                 if value is not None]
+    if args.world != "fast" and fast_only:
+        return fail(f"{', '.join(fast_only)} apply to the fast world (a simulated clock); a {args.world} race runs "
+                    "on the wall clock, asynchronous by nature: add --world fast")
     try:
         delays = _parse_delays(args.delay, args.players)
-        if args.delay and args.mode != "delay":
+        kind = args.mode or "sync"
+        if args.delay and kind != "delay":
             return fail("--delay needs --mode delay")
-        mode = ExecutionMode(args.mode, delays, args.compute_scale)
+        mode = ExecutionMode(kind, delays, 1.0 if args.compute_scale is None else args.compute_scale)
         if args.laps is not None and args.laps < 1:
             return fail(f"--laps must be >= 1, got {args.laps}")
         setup = RaceSetup(tuple(args.players), args.track, args.speed, mode, args.seed, args.swap, args.laps,
                           args.noise, args.planner_config, args.world_config)
     except ValueError as exc:
         return fail(str(exc))
-    default_out = Path("runs") / f"{Path(args.track).stem}-{Path(args.speed).stem}-{args.mode}-seed{args.seed}"
+    clock = mode.kind if args.world == "fast" else args.world
+    default_out = Path("runs") / f"{Path(args.track).stem}-{Path(args.speed).stem}-{clock}-seed{args.seed}"
     out = Path(args.out) if args.out else default_out
     if args.world != "fast":
         from groundstation.hil_cli import race_hil

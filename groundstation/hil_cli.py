@@ -18,9 +18,6 @@ def race_hil(args, setup, out: Path, fail) -> int:
     from groundstation.recording.commands import race_recorder
     from planners.config import ConfigError
 
-    if args.mode != "sync" or args.delay:
-        print("groundstation race: note: --mode/--delay apply to the fast world; hil and live run on the wall "
-              "clock (asynchronous)", file=sys.stderr)
     if args.world == "live" and not args.zenoh_connect:
         return fail("--world live needs --zenoh-connect ENDPOINT of the running drones")
     drones = tuple(args.drones) if args.drones else ("d0", "d1")

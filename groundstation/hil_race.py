@@ -43,6 +43,7 @@ from groundstation.race import PlayerLog, RaceLog, RaceOutcome, RaceSetup
 from groundstation.referee_node import RefereeNode
 from onboard import protocol as P
 from planners.config import load_config, require
+from planners.planner_config import load_planner_config
 from planners.rules import load_rules
 from planners.track import load_track
 from sim_hil.fast_world import start_grid
@@ -108,7 +109,9 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     if setup.laps is not None:
         rules = replace(rules, laps=setup.laps)
     settings = load_hil_race_settings(options.hil_config)
-    if options.world == "hil":   # a bad emulator section or vehicle file fails here, before any process starts
+    # a bad planner, emulator or vehicle file fails here, before any process starts (exit 2, file and field)
+    load_planner_config(setup.planner_config)
+    if options.world == "hil":
         load_vehicle(load_emulator_config(options.hil_config).vehicle)
     wcfg = load_world_config(setup.world_config)
     n = len(setup.players)
@@ -120,7 +123,6 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     recorder = options.recorder
     if recorder is not None:   # metadata (git revision, checkpoints' hashes) before anything runs
         from groundstation.race import RaceStart
-        from planners.planner_config import load_planner_config
 
         recorder.start(RaceStart(setup, track, rules, load_planner_config(setup.planner_config), wcfg,
                                  grid.attacker0, grid.progress.copy(), 1.0 / REFEREE_RATE_HZ))

@@ -101,8 +101,10 @@ def test_cli_bad_track_unknown_planner_and_bad_arguments_exit_2(tmp_path):
     assert proc.returncode == 2 and "known planners" in proc.stderr
     proc = _groundstation("race", "--players", "mpc_cvel", "--track", "atlantis", cwd=tmp_path)
     assert proc.returncode == 2 and "no tracks named" in proc.stderr
-    proc = _groundstation("race", "--players", "mpc_cvel", "mpc_cvel", "--mode", "delay", "--delay", "0=abc",
-                          cwd=tmp_path)
+    proc = _groundstation("race", "--world", "fast", "--players", "mpc_cvel", "mpc_cvel", "--mode", "delay",
+                          "--delay", "0=abc", cwd=tmp_path)
     assert proc.returncode == 2 and "not a number" in proc.stderr
     proc = _groundstation("race", "--players", "mpc_cvel", "--speed", "warp", cwd=tmp_path)
     assert proc.returncode == 2 and "no rules named" in proc.stderr
+    proc = _groundstation("race", "--players", "mpc_cvel", "--mode", "async", cwd=tmp_path)   # the hil world
+    assert proc.returncode == 2 and "--mode apply to the fast world" in proc.stderr and "--world fast" in proc.stderr

@@ -34,8 +34,9 @@ def _decoder(channel: dict):
 def test_a_websocket_client_receives_the_live_scene(tmp_path):
     out = tmp_path / "live"
     proc = subprocess.Popen(
-        [sys.executable, "-m", "groundstation.cli", "race", "--players", "mpc_cvel", "--laps", "1", "--no-record",
-         "--view", "--view-port", "0", "--view-rate", "0", "--view-wait", "60", "--out", str(out), "--quiet"],
+        [sys.executable, "-m", "groundstation.cli", "race", "--world", "fast", "--players", "mpc_cvel", "--laps", "1",
+         "--no-record", "--view", "--view-port", "0", "--view-rate", "0", "--view-wait", "60", "--out", str(out),
+         "--quiet"],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     received: dict[str, list] = {"/scene/track": [], "/scene/drones": [], "/race/referee/sample": []}
     try:

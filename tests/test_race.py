@@ -67,8 +67,8 @@ def _cli(*args, cwd):
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_head_to_head_race_from_the_command_line(mode, tmp_path):
     out = tmp_path / mode
-    proc = _cli("race", "--players", "mpc_sopt", "mpc_cvel", "--track", "lemniscate", "--speed", "high",
-                "--mode", mode, "--seed", "1", "--out", str(out), cwd=tmp_path)
+    proc = _cli("race", "--world", "fast", "--players", "mpc_sopt", "mpc_cvel", "--track", "lemniscate", "--speed",
+                "high", "--mode", mode, "--seed", "1", "--out", str(out), cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     result = json.loads((out / "result.json").read_text())
     assert result["winner"] in (0, 1, None)

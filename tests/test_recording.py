@@ -423,7 +423,7 @@ def test_a_bad_recording_config_is_refused_with_file_field_and_reason(recorded, 
     bad = tmp_path / "recording.yaml"
     bad.write_text((ROOT / "configs" / "recording.yaml").read_text().replace("compression: zstd",
                                                                             "compression: gzip"))
-    args = (["race", "--players", "mpc_cvel", "--laps", "1", "--out", str(tmp_path / "r"), "--quiet"]
+    args = (["race", "--world", "fast", "--players", "mpc_cvel", "--laps", "1", "--out", str(tmp_path / "r"), "--quiet"]
             if command == "race" else ["replay", str(recorded[0])])
     proc = _cli(*args, "--recording-config", str(bad))
     assert proc.returncode == 2, proc.stderr

@@ -46,9 +46,9 @@ def _states_until(t_end: float, seed: int, laps: int) -> tuple[np.ndarray, np.nd
 def test_sigkilled_race_leaves_a_readable_judgeable_recording(tmp_path):
     out = tmp_path / "race"
     path = out / "race.mcap"
-    proc = subprocess.Popen([sys.executable, "-m", "groundstation.cli", "race", "--players", *PLAYERS, "--laps", "3",
-                             "--seed", "4", "--out", str(out), "--quiet"], cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.PIPE)
+    proc = subprocess.Popen([sys.executable, "-m", "groundstation.cli", "race", "--world", "fast", "--players",
+                             *PLAYERS, "--laps", "3", "--seed", "4", "--out", str(out), "--quiet"], cwd=ROOT,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         deadline = time.monotonic() + 120
         while time.monotonic() < deadline and proc.poll() is None:
