@@ -59,11 +59,12 @@ class SinglePlayerProblem:
         return self.last.shifted_inputs(t, k, x0), False
 
     def solve(self, t: float, x0: np.ndarray, p_opp: np.ndarray, *, attacker: bool, collision: bool,
-              v_theta_opp, us_guess: np.ndarray | None = None) -> SQPResult:
+              v_theta_opp, us_guess: np.ndarray | None = None, time_budget_s: float | None = None) -> SQPResult:
         """Best response to an opponent at positions ``p_opp`` (K, 3) over the horizon.
 
         ``attacker`` sets the role's speed limit, ``collision`` whether the collision term is on. The SQP starts
         from ``us_guess`` if given (inputs on the knots ``t + k dt``), else from the previous plan shifted.
+        ``time_budget_s`` replaces the configured SQP budget (when timed).
         """
         if us_guess is not None:
             us0, cold = us_guess, not np.any(us_guess)
@@ -76,7 +77,7 @@ class SinglePlayerProblem:
             r_col=self.config.planned_collision_radius(self.rules), v_theta_opp=v_theta_opp)
         s = self.config.sqp
         return self.sqp.solve(x0, us0, ctx, s.max_iterations_cold if cold else s.max_iterations,
-                              None if self.timed else float("inf"))
+                              time_budget_s if self.timed else float("inf"))
 
     def to_plan(self, t: float, result: SQPResult, solve_time: float, opponent: np.ndarray | None) -> Plan:
         """Turn a solve into a plan; a failed solve becomes the previous plan (FALLBACK) or FAILED."""

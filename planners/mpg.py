@@ -260,6 +260,7 @@ class MPGPlanner:
         self._last_z: np.ndarray | None = None
         self._last_mcp: GameMCP | None = None
         self._last_key: tuple = ()
+        self.crash_iterations = 0  # the MCP iterations spent inside the last crash (the defender's own block)
 
     def reset(self) -> None:
         self.last = None
@@ -270,33 +271,51 @@ class MPGPlanner:
             pb.reset()
 
     # ------------------------------------------------------------------ the MCP
-    def build_mcp(self, obs: Observation, crash: bool = True) -> GameMCP:
+    def build_mcp(self, obs: Observation, crash: bool = True, deadline: float | None = None) -> GameMCP:
         """The game of this planning step as an MCP; MCP player 0 is the ego, player 1 its opponent.
 
         ``z0`` is the crash point (``crash=True``) or the previous equilibrium shifted in time (zeros on a
-        cold start). Every other solver can be run on exactly this problem.
+        cold start). Every other solver can be run on exactly this problem. ``deadline`` (a
+        ``time.perf_counter()`` value) bounds the crash's own MCP solve (see :meth:`_best_responses`).
         """
         order = (obs.ego,) if obs.opponent is None else (obs.ego, obs.opponent)
+        warm_u, warm_mu = self._warm_start(obs, order)
+        self.crash_iterations = 0
+        if not crash:
+            return self._game(obs, order, warm_u, warm_mu)
+        return self._best_responses(obs, order, warm_u, warm_mu, deadline)
+
+    def _block(self, obs: Observation, order: tuple[int, ...], slot: int, us_guess: np.ndarray):
+        """Player ``order[slot]``'s :class:`PlayerBlock` (its stage weights scheduled along ``us_guess``'s
+        rollout) and its inputs made feasible."""
         pb, sqp = self.problem, self.problem.sqp
         k = pb.model.horizon
+        idx = order[slot]
+        x0 = pb.state_of(obs.players[idx])
+        attacker = obs.attacker == idx
+        us0 = sqp.make_feasible(x0, us_guess)
+        ctx = pb.cost.context(sqp.rollout(x0, us0)[:, THETA], np.tile(_NO_OPPONENT, (k, 1)),
+                              attacker=attacker and len(order) == 2,
+                              v_max=self.config.planned_speed(self.rules, attacker),
+                              r_col=self.config.planned_collision_radius(self.rules))
+        lo, hi = sqp.state_bounds(x0)
+        free = sqp.sx @ x0
         rows = (np.arange(k)[:, None] * NX + sqp._idx[None, :]).ravel()
-        warm_u, warm_mu = self._warm_start(obs, order)
-        guesses = self._best_responses(obs, order, warm_u) if crash else warm_u
-        players, z_u, z_mu = [], [], []
-        for slot, idx in enumerate(order):
-            x0 = pb.state_of(obs.players[idx])
-            attacker = obs.attacker == idx
-            us0 = sqp.make_feasible(x0, guesses[slot])
-            ctx = pb.cost.context(sqp.rollout(x0, us0)[:, THETA], np.tile(_NO_OPPONENT, (k, 1)),
-                                  attacker=attacker and len(order) == 2,
-                                  v_max=self.config.planned_speed(self.rules, attacker),
-                                  r_col=self.config.planned_collision_radius(self.rules))
-            lo, hi = sqp.state_bounds(x0)
-            free = sqp.sx @ x0
-            players.append(PlayerBlock(x0, ctx, lo.ravel(), hi.ravel(), free[rows], free.reshape(k, NX), attacker))
-            z_u.append(us0.ravel())
-            z_mu.append(warm_mu[slot])
-        return GameMCP(pb, self._game_costs[len(order)], players, np.concatenate(z_u + z_mu))
+        return PlayerBlock(x0, ctx, lo.ravel(), hi.ravel(), free[rows], free.reshape(k, NX), attacker), us0
+
+    def _game(self, obs: Observation, order: tuple[int, ...], guesses: list[np.ndarray],
+              mus: list[np.ndarray], blocks: dict[int, PlayerBlock] | None = None) -> GameMCP:
+        """The MCP from each player's inputs and multipliers; ``blocks`` (by slot) are players already set up
+        (their inputs feasible)."""
+        players, z_u = [], []
+        for slot in range(len(order)):
+            if blocks and slot in blocks:
+                block, us0 = blocks[slot], guesses[slot]
+            else:
+                block, us0 = self._block(obs, order, slot, guesses[slot])
+            players.append(block)
+            z_u.append(np.asarray(us0).ravel())
+        return GameMCP(self.problem, self._game_costs[len(order)], players, np.concatenate(z_u + list(mus)))
 
     def _warm_start(self, obs: Observation, order: tuple[int, ...]):
         """Previous equilibrium's inputs shifted to ``obs.t`` and its multipliers; zeros when there is none."""
@@ -315,12 +334,23 @@ class MPGPlanner:
             mus.append(np.concatenate([mu_lo, mu_hi]))
         return us, mus
 
-    def _best_responses(self, obs: Observation, order: tuple[int, ...], warm: list[np.ndarray]):
-        """One Gauss-Seidel sweep of best responses, the defender (or lone player) first."""
+    def _best_responses(self, obs: Observation, order: tuple[int, ...], warm: list[np.ndarray],
+                        warm_mu: list[np.ndarray], deadline: float | None = None) -> GameMCP:
+        """The crash: Gauss-Seidel sweeps of best responses, the defender (or lone player) first.
+
+        In a two-player game the defender's conditions do not involve the attacker (no collision term), so its
+        block of the MCP is solved exactly (its own MCP, from its SQP best response) before the attacker's best
+        response is computed: the attacker then answers the defender's equilibrium trajectory itself. (Against
+        the SQP's defender, which the MCP still moves by up to ~0.1 m, the attacker's stiff collision term left
+        its best response far from stationary, and its MCP block took many Newton iterations or none converged.)
+        """
         k = self.problem.model.horizon
+        s = self.settings
         guesses = {idx: warm[slot] for slot, idx in enumerate(order)}
+        mus = {idx: warm_mu[slot] for slot, idx in enumerate(order)}
         trajectories: dict[int, np.ndarray] = {}
-        for _ in range(self.settings.best_response_sweeps):
+        blocks: dict[int, PlayerBlock] = {}
+        for _ in range(s.best_response_sweeps):
             for idx in sorted(order, key=lambda j: j == obs.attacker):
                 slot = order.index(idx)
                 pb = self._crash[slot]
@@ -335,18 +365,41 @@ class MPGPlanner:
                     p_opp = np.tile(_NO_OPPONENT, (k, 1))
                 collision = attacker and bool(others)
                 res = pb.solve(obs.t, x0, p_opp, attacker=attacker, collision=collision, v_theta_opp=0.0,
-                               us_guess=guesses[idx])
+                               us_guess=guesses[idx], time_budget_s=self._remaining(deadline))
                 if collision and res.status.has_new_plan and self._near(res.xs[1:, POS], p_opp):
                     # Near the opponent the attacker's problem has several local optima (which side, before or
                     # behind); the equilibrium's own basin need not hold the best one. Try a fresh start too.
                     fresh = pb.solve(obs.t, x0, p_opp, attacker=attacker, collision=collision, v_theta_opp=0.0,
-                                     us_guess=np.zeros((k, NU)))
+                                     us_guess=np.zeros((k, NU)), time_budget_s=self._remaining(deadline))
                     if fresh.status.has_new_plan and fresh.cost < res.cost:
                         res = fresh
                 if res.status.has_new_plan:
                     guesses[idx] = res.us
                     trajectories[idx] = res.xs
-        return [guesses[idx] for idx in order]
+                if others and not collision:
+                    # The defender: solve its own block of the game exactly, with its own MCP.
+                    block, us0 = self._block(obs, order, slot, guesses[idx])
+                    own = GameMCP(self.problem, self._game_costs[1], [block], np.concatenate([us0.ravel(), mus[idx]]))
+                    r = solve_mcp(own.F, own.J, own.lb, own.ub, own.z0, tol=s.tolerance, max_iter=s.max_iterations,
+                                  time_limit=self._remaining(deadline))
+                    self.crash_iterations += r.iterations
+                    if np.all(np.isfinite(r.z)) and np.all(np.isfinite(own.F(r.z))):
+                        guesses[idx] = own.inputs(r.z, 0).copy()
+                        mus[idx] = r.z[own.nu:].copy()
+                        trajectories[idx] = np.vstack([x0[None], own.states(r.z, 0)])
+                    else:
+                        guesses[idx] = us0
+                    blocks[slot] = block
+                else:
+                    blocks.pop(slot, None)
+        return self._game(obs, order, [guesses[idx] for idx in order], [mus[idx] for idx in order], blocks)
+
+    def _remaining(self, deadline: float | None) -> float | None:
+        """Seconds left before ``deadline`` (at least a tenth of the budget, as the MCP solve gets), or None."""
+        if deadline is None:
+            return None
+        budget = self.settings.time_budget_s
+        return max(deadline - time.perf_counter(), 0.1 * budget)
 
     def _near(self, positions: np.ndarray, opponent: np.ndarray) -> bool:
         """Whether a planned trajectory comes within the planned collision radius plus its width of the opponent."""
@@ -357,8 +410,9 @@ class MPGPlanner:
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()
         try:
-            mcp = self.build_mcp(obs)
+            mcp = self.build_mcp(obs, deadline=start + self.settings.time_budget_s if self.timed else None)
             result = self._solve(mcp, start)
+            result.iterations += self.crash_iterations
         except Exception as exc:  # a solver exception must never crash a race
             return self._fallback(obs, time.perf_counter() - start, f"MPG raised {type(exc).__name__}: {exc}")
         self.last_result = result
