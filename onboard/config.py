@@ -24,7 +24,21 @@ from typing import Any, TypeVar, get_args, get_origin
 
 T = TypeVar("T")
 
-CONFIG_DIR = Path(__file__).resolve().parent.parent / "configs"
+
+
+def config_dir() -> Path:
+    """Where the onboard's own config files live (``onboard.yaml``, ``vehicles/*.yaml``, ``zenoh/peer.json5``).
+
+    In a checkout of the repository that is its ``configs/`` (the one source of truth, next to ``onboard/``);
+    in the drone computer's install (the wheel of ``python -m tools.build_onboard``, which holds ``onboard/``
+    alone) it is the copy packaged with it, ``onboard/_configs/``. The copy exists only inside the wheel.
+    """
+    here = Path(__file__).resolve().parent
+    repo = here.parent / "configs"
+    return repo if (repo / "onboard.yaml").is_file() else here / "_configs"
+
+
+CONFIG_DIR = config_dir()
 
 
 class ConfigError(ValueError):

@@ -36,6 +36,8 @@ from pathlib import Path
 
 import numpy as np
 
+from onboard.config import CONFIG_DIR
+
 PROTOCOL_VERSION = 1
 HEADER = struct.Struct("<BBHIq")
 _NAME = re.compile(r"^[a-z0-9_-]{1,32}$")
@@ -646,7 +648,7 @@ class Decoder:
 
 
 # ------------------------------------------------------------------------------------------------ sessions
-ZENOH_CONFIG = Path(__file__).resolve().parent.parent / "configs" / "zenoh" / "peer.json5"
+ZENOH_CONFIG = CONFIG_DIR / "zenoh" / "peer.json5"  # the repo's configs/ or the wheel's copy (config_dir)
 
 
 def loopback_endpoint(port: int, scheme: str = "tcp") -> str:
