@@ -25,7 +25,6 @@ from typing import Any, TypeVar, get_args, get_origin
 T = TypeVar("T")
 
 
-
 def config_dir() -> Path:
     """Where the onboard's own config files live (``onboard.yaml``, ``vehicles/*.yaml``, ``zenoh/peer.json5``).
 
