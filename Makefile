@@ -6,7 +6,7 @@ PIP := $(VENV)/bin/pip
 # torch is pinned to the CPU wheel (2.13.0); a bare `torch` would pull a multi-GB CUDA build.
 TORCH := torch==2.13.0
 
-.PHONY: race test lint bench models clean .venv
+.PHONY: race test lint bench models onboard-wheel clean .venv
 
 $(VENV)/.bootstrapped: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -25,6 +25,11 @@ test: $(VENV)/.bootstrapped
 
 lint: $(VENV)/.bootstrapped
 	$(VENV)/bin/ruff check .
+
+# The drone computer's install: dist/racing_stack_onboard-<version>-py3-none-any.whl, onboard/ alone with copies of the
+# configs it reads, depending on numpy, filterpy, eclipse-zenoh and pymavlink only (README: Installing on the drone).
+onboard-wheel: $(VENV)/.bootstrapped
+	$(PY) -m tools.build_onboard --out dist
 
 bench: $(VENV)/.bootstrapped
 	$(PY) -m tools.bench_planners --out runs/bench_planners.json
