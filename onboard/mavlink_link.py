@@ -79,37 +79,41 @@ class FlightControllerLink:
                 return out
             except ConnectionRefusedError:
                 continue
-            try:
-                # One MAVLink frame per datagram (as both ends send): decode it whole, CRC checked by
-                # pymavlink, without the byte-by-byte stream parser.
-                msgs = [self.mav.decode(bytearray(data))]
-            except (mavlink.MAVError, struct.error, IndexError, ValueError):
-                self.parse_errors += 1
-                continue
-            self.heard_ns = now_ns
-            for msg in msgs:
-                kind = msg.get_type()
-                if kind == "HIGHRES_IMU":
-                    sample = self._imu(msg, now_ns)
-                    if sample is not None:
-                        out.append(sample)
-                elif kind == "ACTUATOR_OUTPUT_STATUS":
-                    rotors = np.asarray(msg.actuator[:4], dtype=float)
-                    if np.isfinite(rotors).all() and (rotors >= 0).all() and (rotors <= self.max_rotor_radps).all():
-                        self.rotors = rotors
-                    else:
-                        self.rejected_values += 1
-                elif kind == "EXTENDED_SYS_STATE":
-                    self.on_ground = msg.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
-                elif kind == "HEARTBEAT":
-                    self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
-                    self.crashed = self.crashed or msg.system_status == mavlink.MAV_STATE_EMERGENCY
-                elif kind == "STATUSTEXT":
-                    text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
-                    if text.startswith("CRASH"):
-                        self.crashed = True
-                elif kind == "COMMAND_ACK":
-                    self.last_ack = (msg.command, msg.result)
+            sample = self.handle_datagram(data, now_ns)
+            if sample is not None:
+                out.append(sample)
+
+    def handle_datagram(self, data: bytes, now_ns: int) -> ImuSample | None:
+        """One datagram from the flight controller (one MAVLink frame: both ends send one per datagram): its IMU
+        sample, if it is one; other messages update the link's state; a bad frame or value is counted."""
+        try:
+            # decode the frame whole, CRC checked by pymavlink, without the byte-by-byte stream parser
+            msg = self.mav.decode(bytearray(data))
+        except (mavlink.MAVError, struct.error, IndexError, ValueError):
+            self.parse_errors += 1
+            return None
+        self.heard_ns = now_ns
+        kind = msg.get_type()
+        if kind == "HIGHRES_IMU":
+            return self._imu(msg, now_ns)
+        if kind == "ACTUATOR_OUTPUT_STATUS":
+            rotors = np.asarray(msg.actuator[:4], dtype=float)
+            if np.isfinite(rotors).all() and (rotors >= 0).all() and (rotors <= self.max_rotor_radps).all():
+                self.rotors = rotors
+            else:
+                self.rejected_values += 1
+        elif kind == "EXTENDED_SYS_STATE":
+            self.on_ground = msg.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
+        elif kind == "HEARTBEAT":
+            self.armed = bool(msg.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+            self.crashed = self.crashed or msg.system_status == mavlink.MAV_STATE_EMERGENCY
+        elif kind == "STATUSTEXT":
+            text = msg.text if isinstance(msg.text, str) else bytes(msg.text).decode(errors="replace")
+            if text.startswith("CRASH"):
+                self.crashed = True
+        elif kind == "COMMAND_ACK":
+            self.last_ack = (msg.command, msg.result)
+        return None
 
     def _imu(self, msg, now_ns: int) -> ImuSample | None:
         acc = np.array([msg.xacc, msg.yacc, msg.zacc], dtype=float)

@@ -91,15 +91,17 @@ class FlightControllerEmulator:
                 continue
             if now_ns < self.uplink_lost_until_ns:
                 continue
-            try:
-                # One MAVLink frame per datagram (as both ends send): decode it whole, CRC checked by
-                # pymavlink, without the byte-by-byte stream parser.
-                msgs = [self.mav.decode(bytearray(data))]
-            except (mavlink.MAVError, struct.error, IndexError, ValueError):
-                self.parse_errors += 1
-                continue
-            for msg in msgs:
-                self._handle(msg, now_ns)
+            self.handle_datagram(data, now_ns)
+
+    def handle_datagram(self, data: bytes, now_ns: int) -> None:
+        """One datagram from the companion (one MAVLink frame: both ends send one per datagram)."""
+        try:
+            # decode the frame whole, CRC checked by pymavlink, without the byte-by-byte stream parser
+            msg = self.mav.decode(bytearray(data))
+        except (mavlink.MAVError, struct.error, IndexError, ValueError):
+            self.parse_errors += 1
+            return
+        self._handle(msg, now_ns)
 
     def _handle(self, msg, now_ns: int) -> None:
         kind = msg.get_type()

@@ -5,7 +5,8 @@ The properties are independent of the decoders' code: a decoder never raises out
 accepts satisfies the documented ranges (finite, within the protocol's bounds, unit quaternions) and decodes
 again to itself after re-encoding; what it rejects is counted once. On MAVLink: a frame that fails its CRC, or
 carries NaN / out-of-range values with a valid CRC, never reaches the estimator, the controller or the motors.
-(atheris is not available on this machine's package index; hypothesis only.)
+The properties live in :mod:`tools.fuzz_targets`; :mod:`tools.fuzz_atheris` runs the same ones under atheris's
+coverage-guided libFuzzer (test_atheris_finds_nothing below runs each target briefly).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import os
 import socket
 import struct
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -32,49 +34,12 @@ from sim_hil.flight_controller import FlightControllerEmulator
 from sim_hil.hil_config import load_emulator_config, load_vehicle
 from sim_hil.quadrotor import Quadrotor
 from tests.test_protocol import _messages
+from tools.fuzz_targets import check_invariants as _check_invariants
+from tools.fuzz_targets import decode_all_ways as _decode_all_ways
+from tools.fuzz_targets import finite_array as _finite_array
 
 FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-CLASSES = [P.MocapPose, P.StateEstimate, P.Reference, P.Command, P.Roles, P.RaceEventMsg, P.SimTruth, P.SimEvent,
-           P.SimFault]
 VALID = {type(m): m.encode() for m in _messages()}
-
-
-def _finite_array(a) -> bool:
-    return bool(np.isfinite(np.asarray(a, dtype=float)).all())
-
-
-def _check_invariants(msg) -> None:
-    """What the module docstring promises about an accepted message, checked field by field."""
-    for name in msg.__dataclass_fields__:
-        value = getattr(msg, name)
-        if isinstance(value, np.ndarray | float):
-            assert _finite_array(value), name
-    for name, limit in (("p", P.MAX_POSITION_M), ("target", P.MAX_POSITION_M), ("v", P.MAX_SPEED_MPS)):
-        if hasattr(msg, name):
-            assert np.abs(getattr(msg, name)).max() <= limit * (1 + 1e-6), name
-    if hasattr(msg, "q"):
-        assert abs(float(np.linalg.norm(msg.q)) - 1.0) < 1e-6
-    if isinstance(msg, P.Reference):
-        assert 2 <= msg.knots <= P.MAX_KNOTS and 0 < msg.dt_s <= 1.0 and msg.j.shape == (msg.knots - 1, 3)
-        assert np.abs(msg.a).max() <= P.MAX_ACCEL_MPS2 * (1 + 1e-6) and np.abs(msg.j).max() <= P.MAX_JERK_MPS3 * 1.001
-        for t in (0.0, 0.37 * msg.duration_s, msg.duration_s + 1.0):
-            assert all(_finite_array(x) for x in msg.sample(t))
-    if isinstance(msg, P.Roles):
-        assert msg.attacker == P.NO_PLAYER or msg.attacker < len(msg.progress)
-
-
-def _decode_all_ways(payload: bytes) -> None:
-    for cls in CLASSES:
-        dec = P.Decoder(cls)
-        msg = dec(payload)
-        assert dec.accepted + dec.rejected_total == 1
-        if msg is None:
-            assert dec.last_error
-            continue
-        assert isinstance(msg, cls)
-        _check_invariants(msg)
-        again = P.Decoder(cls)(msg.encode())              # accepted -> re-encodes to an accepted message
-        assert again is not None and again.encode() == msg.encode()
 
 
 @FUZZ
@@ -242,3 +207,18 @@ def test_emulated_flight_controller_never_flies_bad_commands(emulated_fc, items)
     quad.v[:] = 0.0
     quad.omega[:] = 0.0
     quad.on_ground = False
+
+
+@pytest.mark.parametrize("target", ["protocol", "onboard_mavlink", "flight_controller"])
+def test_atheris_finds_nothing(target, tmp_path):
+    """Coverage-guided libFuzzer (atheris) over the same properties: 10 000 inputs per target, no finding (a
+    finding exits non-zero and leaves the input in a crash-* file, printed here)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "tools.fuzz_atheris", target, "-runs=10000", "-seed=8"],
+                          cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parent.parent)})
+    crashes = sorted(tmp_path.glob("crash-*"))
+    assert proc.returncode == 0 and not crashes, (proc.stderr[-3000:], [c.read_bytes() for c in crashes])
+    assert "Done 10000 runs" in proc.stderr
