@@ -102,6 +102,8 @@ class GameMCP:
             template[base:base + nc, rows] = self._c
             template[base + nc:base + 2 * nc, rows] = -self._c
         self._template = template
+        #: Blocks of players whose own MCP the crash has solved already (slot -> its result; their answer is z0's).
+        self.solved_blocks: dict[int, MCPResult] = {}
 
     # ------------------------------------------------------------------ layout
     def inputs(self, z: np.ndarray, i: int) -> np.ndarray:
@@ -260,7 +262,6 @@ class MPGPlanner:
         self._last_z: np.ndarray | None = None
         self._last_mcp: GameMCP | None = None
         self._last_key: tuple = ()
-        self.crash_iterations = 0  # the MCP iterations spent inside the last crash (the defender's own block)
 
     def reset(self) -> None:
         self.last = None
@@ -280,7 +281,6 @@ class MPGPlanner:
         """
         order = (obs.ego,) if obs.opponent is None else (obs.ego, obs.opponent)
         warm_u, warm_mu = self._warm_start(obs, order)
-        self.crash_iterations = 0
         if not crash:
             return self._game(obs, order, warm_u, warm_mu)
         return self._best_responses(obs, order, warm_u, warm_mu, deadline)
@@ -350,6 +350,7 @@ class MPGPlanner:
         mus = {idx: warm_mu[slot] for slot, idx in enumerate(order)}
         trajectories: dict[int, np.ndarray] = {}
         blocks: dict[int, PlayerBlock] = {}
+        solved: dict[int, MCPResult] = {}
         for _ in range(s.best_response_sweeps):
             for idx in sorted(order, key=lambda j: j == obs.attacker):
                 slot = order.index(idx)
@@ -382,17 +383,20 @@ class MPGPlanner:
                     own = GameMCP(self.problem, self._game_costs[1], [block], np.concatenate([us0.ravel(), mus[idx]]))
                     r = solve_mcp(own.F, own.J, own.lb, own.ub, own.z0, tol=s.tolerance, max_iter=s.max_iterations,
                                   time_limit=self._remaining(deadline))
-                    self.crash_iterations += r.iterations
                     if np.all(np.isfinite(r.z)) and np.all(np.isfinite(own.F(r.z))):
                         guesses[idx] = own.inputs(r.z, 0).copy()
                         mus[idx] = r.z[own.nu:].copy()
                         trajectories[idx] = np.vstack([x0[None], own.states(r.z, 0)])
+                        solved[slot] = r
                     else:
                         guesses[idx] = us0
+                        solved.pop(slot, None)
                     blocks[slot] = block
                 else:
                     blocks.pop(slot, None)
-        return self._game(obs, order, [guesses[idx] for idx in order], [mus[idx] for idx in order], blocks)
+        game = self._game(obs, order, [guesses[idx] for idx in order], [mus[idx] for idx in order], blocks)
+        game.solved_blocks = solved
+        return game
 
     def _remaining(self, deadline: float | None) -> float | None:
         """Seconds left before ``deadline`` (at least a tenth of the budget, as the MCP solve gets), or None."""
@@ -412,7 +416,6 @@ class MPGPlanner:
         try:
             mcp = self.build_mcp(obs, deadline=start + self.settings.time_budget_s if self.timed else None)
             result = self._solve(mcp, start)
-            result.iterations += self.crash_iterations
         except Exception as exc:  # a solver exception must never crash a race
             return self._fallback(obs, time.perf_counter() - start, f"MPG raised {type(exc).__name__}: {exc}")
         self.last_result = result
@@ -465,8 +468,10 @@ class MPGPlanner:
             leader = 0 if not mcp.coupled(0) else 1
             follower = 1 - leader
             first = mcp.player_mcp(leader, mcp.z0, None, self._game_costs[1])
-            r1 = solve_mcp(first.F, first.J, first.lb, first.ub, first.z0, tol=s.tolerance,
-                           max_iter=s.max_iterations, time_limit=remaining())
+            r1 = mcp.solved_blocks.get(leader)  # the crash has solved it already (its answer is in z0)
+            if r1 is None:
+                r1 = solve_mcp(first.F, first.J, first.lb, first.ub, first.z0, tol=s.tolerance,
+                               max_iter=s.max_iterations, time_limit=remaining())
             leader_positions = first.states(r1.z, 0)[:, POS]
             second = mcp.player_mcp(follower, mcp.z0, leader_positions, self._game_costs[1])
             r2 = solve_mcp(second.F, second.J, second.lb, second.ub, second.z0, tol=s.tolerance,
