@@ -19,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planners.cost import N_RES, W_QDV, W_QJ, RacingCost, StageContext
+from planners.cost import W_QDV, W_QJ, RacingCost, StageContext
 from planners.dynamics import NU, NX, ActuationLimits, PointMassModel
 from planners.plan import PlanStatus
 from planners.planner_config import SQPSettings
@@ -27,6 +27,8 @@ from planners.qp import DenseQP
 
 #: Residual rows (planners.cost.stage_terms) that depend on the states; rows 4-7 are sqrt(q) * u.
 _STATE_RESIDUALS = np.array([0, 1, 2, 3, 8, 9])
+#: The state components the residuals and the linear term depend on (position, velocity, progress, its rate).
+_COST_STATES = np.array([0, 1, 2, 3, 4, 5, 9, 10])
 
 
 @dataclass
@@ -51,6 +53,7 @@ class GaussNewtonSQP:
         self.k = k
         self.sx, self.su = model.condensed
         self._su3 = self.su.reshape(k, NX, k * NU)
+        self._su3_cost = np.ascontiguousarray(self._su3[:, _COST_STATES, :])
         self._idx = limits.constrained_states()
         rows = (np.arange(k)[:, None] * NX + self._idx[None, :]).ravel()
         self._c = np.ascontiguousarray(self.su[rows])
@@ -62,7 +65,6 @@ class GaussNewtonSQP:
         n = k * NU
         self._qp = DenseQP(n, self._c, settings.qp_eps_abs)
         self._ulb_all, self._uub_all = np.tile(self._ulb, k), np.tile(self._uub, k)
-        self._stage = np.arange(k)
         self._diag = np.diag_indices(n)
 
     # ------------------------------------------------------------------ constraints
@@ -153,12 +155,13 @@ class GaussNewtonSQP:
         """Gradient (4K,) of the cost in ``U`` at ``(xs = x[1..K], us)`` and its regularised Gauss-Newton
         Hessian ``2 J^T J + rho I`` (4K, 4K), ``J`` the residuals' Jacobian through the condensed dynamics."""
         r, r_x, r_u, l_x = self.cost.gauss_newton(xs, us, ctx)
-        jac = np.matmul(r_x, self._su3)  # (K, 10, 4K): d r_k / d U through the states
-        jac.reshape(self.k, N_RES, self.k, NU)[self._stage, :, self._stage, :] += r_u
-        grad = 2.0 * (jac.reshape(-1, self.k * NU).T @ r.ravel()) + self.su.T @ l_x.ravel()
-        # The input-regularisation residuals are sqrt(q) u: their J^T J is a constant diagonal, added directly
-        # instead of through the dense product of the state-dependent residual rows.
-        state_rows = jac[:, _STATE_RESIDUALS, :].reshape(-1, self.k * NU)
+        # Only the state-dependent residual rows go through the condensed dynamics (the input rows sqrt(q) u
+        # have r_x = 0 and their J^T J is a constant diagonal, added below), and only through the state
+        # components the cost involves (r_x's other columns are zero): J_s = r_x[:, S, C] Su[C].
+        jac = np.matmul(r_x[:, _STATE_RESIDUALS[:, None], _COST_STATES[None, :]], self._su3_cost)  # (K, 6, 4K)
+        state_rows = jac.reshape(-1, self.k * NU)
+        grad = 2.0 * (state_rows.T @ r[:, _STATE_RESIDUALS].ravel()) + self.su.T @ l_x.ravel()
+        grad += 2.0 * np.einsum("kri,kr->ki", r_u, r).ravel()  # the inputs' own rows: d r_k / d u_k
         hess = 2.0 * (state_rows.T @ state_rows)
         q_input = np.empty((self.k, NU))
         q_input[:, :3] = ctx.weights[:, W_QJ, None]
