@@ -40,7 +40,10 @@ mpg:                      # the model predictive game (planners.mpg)
   time_budget_s: 0.05
   best_response_sweeps: 1 # the defender's problem does not involve the attacker: one sweep is exact
   best_response_iterations: 20
-  best_response_cost_tolerance: 1.0e-5
+  best_response_cost_tolerance: 1.0e-4  # the MCP polishes the crash: 1e-5 -> 1e-4 cut the crash's SQP
+                          # iterations 37 -> 31 a plan, MCP iterations 8.0 -> 8.2, unconverged 52 -> 48 of 1250,
+                          # same equilibrium on bench_mpg's states, untimed (plans within 0.6 mm at p90; 6
+                          # of 1250 in another basin)
   multistart_distance_m: 0.3  # near the defender, try a fresh start for the attacker's best response too
 lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   enabled: true
