@@ -36,6 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+from scipy.linalg import lapack
 
 ArrayFn = Callable[[np.ndarray], np.ndarray]
 
@@ -150,9 +151,8 @@ def _newton_direction(jac, phi, da, db):
             d_held = np.zeros(n)
             d_held[hold_idx] = d[hold_idx]
             rhs = rhs - db[keep] * (jk @ d_held)
-        try:
-            sol = np.linalg.solve(m, rhs)
-        except np.linalg.LinAlgError:
+        _, _, sol, info = lapack.dgesv(m, rhs, overwrite_a=1)  # np.linalg.solve's LU, without its overhead
+        if info != 0:
             return None
     if not np.all(np.isfinite(sol)):
         return None

@@ -24,6 +24,7 @@ evaluation (``RacingCost.track_params``), so ``F`` and ``J`` are those of the ex
 from __future__ import annotations
 
 import time
+import weakref
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -40,6 +41,31 @@ from planners.track import Track
 #: The state components the stage cost depends on (position, velocity, progress, progress rate); its Hessian is
 #: zero in the others and between states and inputs (planners.cost.stage_terms).
 _COST_STATES = np.array([0, 1, 2, 3, 4, 5, 9, 10])
+
+
+_TEMPLATES: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _multiplier_template(sqp, m: int) -> np.ndarray:
+    """The Jacobian's constant part for ``m`` players (the state-limit rows ``C`` and their multipliers'
+    columns ``-C^T, C^T``), built once per problem and player count and shared (read-only) by every
+    :class:`GameMCP` of that shape."""
+    per_problem = _TEMPLATES.setdefault(sqp, {})
+    if m not in per_problem:
+        c = sqp._c
+        nc, nu = c.shape
+        n = m * nu + 2 * m * nc
+        template = np.zeros((n, n))
+        for i in range(m):
+            rows = slice(i * nu, (i + 1) * nu)
+            base = m * nu + 2 * i * nc
+            template[rows, base:base + nc] = -c.T
+            template[rows, base + nc:base + 2 * nc] = c.T
+            template[base:base + nc, rows] = c
+            template[base + nc:base + 2 * nc, rows] = -c
+        template.flags.writeable = False
+        per_problem[m] = template
+    return per_problem[m]
 
 
 @dataclass
@@ -93,15 +119,7 @@ class GameMCP:
         self._lo = np.stack([p.lo for p in players])
         self._hi = np.stack([p.hi for p in players])
         self._c0 = np.stack([p.c0 for p in players])
-        template = np.zeros((self.n, self.n))
-        for i in range(m):
-            rows = slice(i * nu, (i + 1) * nu)
-            base = m * nu + 2 * i * nc
-            template[rows, base:base + nc] = -self._c.T
-            template[rows, base + nc:base + 2 * nc] = self._c.T
-            template[base:base + nc, rows] = self._c
-            template[base + nc:base + 2 * nc, rows] = -self._c
-        self._template = template
+        self._template = _multiplier_template(sqp, m)  # the constant blocks of J (shared, read-only)
         #: Blocks of players whose own MCP the crash has solved already (slot -> its result; their answer is z0's).
         self.solved_blocks: dict[int, MCPResult] = {}
 

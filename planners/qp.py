@@ -29,6 +29,13 @@ _FEAS_TOL = 1e-9   # bound violation accepted, relative to max(1, |bound|)
 _DUAL_TOL = 1e-10  # multiplier of the wrong sign accepted
 
 
+def _solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
+    """``a^-1 b`` by LAPACK's LU (``gesv``, as ``np.linalg.solve``, without its per-call overhead, which dominated
+    these small working-set systems); None if ``a`` is singular."""
+    _, _, x, info = lapack.dgesv(a, b)
+    return x if info == 0 else None
+
+
 def aligned_empty(shape, align: int = 64) -> np.ndarray:
     """A float64 array whose data starts at a multiple of ``align`` bytes."""
     count = int(np.prod(shape))
@@ -106,10 +113,10 @@ class DenseQP:
         b = np.where(sides > 0, hi[rows], lo[rows])
         y = self._forward(linv, np.ascontiguousarray(self._a[rows].T))
         s = y.T @ y
-        try:
-            lam = -np.linalg.solve(s, b + y.T @ q)
-        except np.linalg.LinAlgError:
+        lam = _solve_small(s, b + y.T @ q)
+        if lam is None:
             return None, None, None
+        lam = -lam
         if not np.all(np.isfinite(lam)):
             return None, None, None
         return -self._backward(linv, q + y @ lam), lam, y
@@ -158,9 +165,9 @@ class DenseQP:
         of row ``r`` drives to zero — or None if there is none (no point satisfies them all). -1 if ``r`` is
         independent."""
         y_r = self._forward(linv, self._a[r])
-        try:  # normal equations with the working set's Gram matrix (regular: the working rows are independent)
-            coef = np.linalg.solve(y_w.T @ y_w, y_w.T @ y_r)
-        except np.linalg.LinAlgError:
+        # normal equations with the working set's Gram matrix (regular: the working rows are independent)
+        coef = _solve_small(y_w.T @ y_w, y_w.T @ y_r)
+        if coef is None:
             coef, *_ = np.linalg.lstsq(y_w, y_r, rcond=None)
         if np.linalg.norm(y_w @ coef - y_r) > 1e-9 * max(1.0, float(np.linalg.norm(y_r))):
             return -1
