@@ -9,7 +9,7 @@ import torch
 
 from planners.dynamics import NX
 from planners.lmpg.batch_cost import BatchRacingCost
-from planners.lmpg.encoding import encode
+from planners.lmpg.encoding import ObservationSpec, encode, encode_one
 from planners.lmpg.qp_layer import CHANNEL_STATES, ChannelProjector, TrajectoryQPLayer, _cumulation, channel_bounds
 from planners.planner_config import load_planner_config
 from planners.rules import load_rules
@@ -155,6 +155,19 @@ def test_encoding_is_invariant_to_moving_and_turning_the_scene():
     b = _transform_states(a, flip, np.zeros(3))
     h_a, h_b = encode(base, a[0][None], a[1][None], [True]), encode(flipped, b[0][None], b[1][None], [True])
     assert not np.allclose(h_a[0, 21:24], h_b[0, 21:24])  # the acceleration relative to gravity differs
+
+
+@pytest.mark.parametrize("spec", [ObservationSpec(), ObservationSpec(5, 0.75, True)])
+def test_one_state_encoding_equals_the_batch_encoding(spec):
+    """The planner's one-state path (``encode_one``, matrix products on one frame) and the training's batch path
+    (``encode``, einsums over frames) give the same H, with and without an opponent (a time trial)."""
+    rng = np.random.default_rng(5)
+    track = load_track("trefoil")
+    for k in range(50):
+        ego, opp = _random_states(rng, track)
+        opp = None if k % 5 == 0 else opp
+        batch = encode(track, ego[None], None if opp is None else opp[None], [k % 2 == 0], spec)[0]
+        np.testing.assert_allclose(encode_one(track, ego, opp, k % 2 == 0, spec), batch, atol=1e-12, rtol=0)
 
 
 def test_batched_cost_equals_the_planners_cost_and_its_gradient_the_finite_difference():

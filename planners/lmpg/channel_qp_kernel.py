@@ -255,3 +255,33 @@ def solve_channels(u_hat: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: 
     fn(rows, n, *[a.ctypes.data for a in args], tol, max_iter, u.ctypes.data, frozen.ctypes.data,
        pinned.ctypes.data, iters.ctypes.data)
     return u, frozen.astype(bool), pinned.astype(bool), iters >= 0
+
+
+class ChannelSolver:
+    """:func:`solve_channels` for a fixed shape (rows, n) with its buffers allocated once: the planner's
+    inference path, where the per-call allocations cost more than the kernel. Same kernel, same numbers."""
+
+    def __init__(self, rows: int, n: int, tol: float = 1e-9, max_iter: int = 60):
+        if _load() is None:
+            raise RuntimeError("the channel-QP kernel needs a C compiler")
+        if n > MAX_N:
+            raise ValueError(f"horizon {n} exceeds the kernel's {MAX_N} stages")
+        self.rows, self.n, self.tol, self.max_iter = rows, n, tol, max_iter
+        self._in = np.empty((5, rows, n))            # u_hat, y_hi, -y_lo, u_hi, -u_lo
+        self._u = np.empty((rows, n))
+        self._frozen = np.empty((rows, n), dtype=np.uint8)
+        self._pinned = np.empty((rows, n), dtype=np.uint8)
+        self._iters = np.empty(rows, dtype=np.int32)
+        self._ptrs = [a.ctypes.data for a in self._in] + [self._u.ctypes.data, self._frozen.ctypes.data,
+                                                          self._pinned.ctypes.data, self._iters.ctypes.data]
+
+    def __call__(self, u_hat: np.ndarray, u_lo: np.ndarray, u_hi: np.ndarray, y_lo: np.ndarray,
+                 y_hi: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Inputs ``u`` (rows, n) (a view of this solver's buffer: copy to keep) and whether all converged."""
+        buf = self._in
+        buf[0], buf[1], buf[3] = u_hat, y_hi, u_hi
+        np.negative(y_lo, out=buf[2])
+        np.negative(u_lo, out=buf[4])
+        p = self._ptrs
+        _fn(self.rows, self.n, p[0], p[1], p[2], p[3], p[4], self.tol, self.max_iter, p[5], p[6], p[7], p[8])
+        return self._u, bool((self._iters >= 0).all())

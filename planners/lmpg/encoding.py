@@ -26,6 +26,7 @@ Vectors are scaled to order one.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -111,4 +112,47 @@ def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.n
     out[:, col + 3:col + 6] = to_ego(a) * _SCALE_ACC
     out[:, col + 6] = ego[:, 10] * _SCALE_VEL
     out[:, col + 7] = np.asarray(attacker, dtype=float).reshape(b)
+    return out
+
+
+def lookahead_rows(track: Track, progress: float, spec: ObservationSpec = PAPER) -> np.ndarray:
+    """The centre-line rows of ``Track.taylor_rows`` (s, p, then its s-derivatives) at ``progress`` and the
+    ``lookahead_points`` ahead of it, (n + 1, 13): what :func:`encode_one` reads (row 0's p' is the tangent)."""
+    return track.taylor_rows(progress + spec.spacing_m * np.arange(spec.lookahead_points + 1))
+
+
+def encode_one(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: bool,
+               spec: ObservationSpec = PAPER, rows: np.ndarray | None = None) -> np.ndarray:
+    """:func:`encode` for one ego (11,) against one opponent (11,) or None: the planner's inference path, the
+    same numbers (tests/test_lmpg.py compares the two) without the batch's einsums. ``rows``: the ego's
+    :func:`lookahead_rows`, if the caller has them already."""
+    n = spec.lookahead_points
+    if rows is None:
+        rows = lookahead_rows(track, float(ego[9]), spec)
+    tx, ty = float(rows[0, 4]), float(rows[0, 5])
+    norm = math.hypot(tx, ty)
+    hx, hy = (tx / max(norm, 1e-12), ty / max(norm, 1e-12)) if norm > 1e-9 else (1.0, 0.0)
+    rot = np.array([[hx, hy, 0.0], [-hy, hx, 0.0], [0.0, 0.0, 1.0]])   # rows: heading, side, up
+    p = ego[0:3]
+    if opp is None:  # a time trial: an opponent half a lap away on the centre line, as fast as the ego
+        far = float(ego[9]) + 0.5 * track.length
+        opp_p = track.position(far)
+        opp_v = track.tangent(far) * float(np.linalg.norm(ego[3:6]))
+    else:
+        opp_p, opp_v = opp[0:3], opp[3:6]
+    out = np.empty(spec.size)
+    out[0:3] = rot @ (opp_p - p) * _SCALE_POS
+    out[3:6] = rot @ opp_v * _SCALE_VEL
+    local = (rows[:, 1:4] - p) @ rot.T * _SCALE_POS                 # own centre-line point, then n ahead
+    out[6:6 + 3 * n] = local[1:].ravel()
+    col = 6 + 3 * n
+    out[col:col + 3] = -local[0]
+    col += 3
+    if spec.world_position:
+        out[col:col + 3] = p * _SCALE_POS
+        col += 3
+    out[col:col + 3] = rot @ ego[3:6] * _SCALE_VEL
+    out[col + 3:col + 6] = rot @ ego[6:9] * _SCALE_ACC
+    out[col + 6] = ego[10] * _SCALE_VEL
+    out[col + 7] = float(attacker)
     return out

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from planners.dynamics import NU
-from planners.lmpg.encoding import ObservationSpec, encode
+from planners.lmpg.encoding import ObservationSpec, encode_one, lookahead_rows
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
 from planners.mpc import SinglePlayerProblem
@@ -102,26 +102,32 @@ class LMPGPlanner:
     def reset(self) -> None:
         self.last = None
 
-    def strategy(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool) -> np.ndarray | None:
-        """Inputs (K, 4) of network ``slot`` for the ego state against the opponent state (planner-model states)."""
-        obs = encode(self.track, ego[None], None if opp is None else opp[None], np.array([attacker]),
-                     self.observation)[0]
+    def strategy(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool,
+                 rows: np.ndarray | None = None) -> np.ndarray | None:
+        """Inputs (K, 4) of network ``slot`` for the ego state against the opponent state (planner-model states);
+        ``rows``: the ego's ``lookahead_rows``, if known."""
+        obs = encode_one(self.track, ego, opp, attacker, self.observation, rows)
         return self._project[slot](self._mlps[slot](obs), ego, self.relax)
+
+    def _state(self, player) -> tuple[np.ndarray, np.ndarray]:
+        """A player's planner-model state and its lookahead rows (one C call gives both the tangent and the
+        centre-line points the encoding needs)."""
+        rows = lookahead_rows(self.track, float(player.progress), self.observation)
+        tangent = rows[0, 4:7] / np.linalg.norm(rows[0, 4:7])
+        return initial_state(player, tangent, self.limits.v_theta_max), rows
 
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()
-        ego_state = initial_state(obs.players[obs.ego], self.track.tangent(obs.players[obs.ego].progress),
-                                  self.limits.v_theta_max)
+        ego_state, ego_rows = self._state(obs.players[obs.ego])
         opp_index = obs.opponent
-        opp_state = None
+        opp_state = opp_rows = None
         if opp_index is not None:
-            opp = obs.players[opp_index]
-            opp_state = initial_state(opp, self.track.tangent(opp.progress), self.limits.v_theta_max)
+            opp_state, opp_rows = self._state(obs.players[opp_index])
         try:
-            us = self.strategy(0, ego_state, opp_state, obs.ego_is_attacker)
+            us = self.strategy(0, ego_state, opp_state, obs.ego_is_attacker, ego_rows)
             prediction = None
             if opp_state is not None:
-                u_opp = self.strategy(1, opp_state, ego_state, obs.attacker == opp_index)
+                u_opp = self.strategy(1, opp_state, ego_state, obs.attacker == opp_index, opp_rows)
                 prediction = self.model.rollout(opp_state, u_opp) if u_opp is not None else None
         except Exception as exc:  # never crash a race
             return self._fallback(obs, start, f"LMPG raised {type(exc).__name__}: {exc}")

@@ -378,16 +378,27 @@ class ChannelProjector:
         self._kernel = not exact and channel_qp_kernel.available()
         ulb, uub = limits.input_bounds()
         self._u_box = (np.repeat(ulb[:, None], horizon, 1), np.repeat(uub[:, None], horizon, 1))
+        if self._kernel:
+            self._solver = channel_qp_kernel.ChannelSolver(NU, horizon)
+            # channel_bounds' unrelaxed constants, for the one-state path (the same arithmetic)
+            xlb, xub = limits.state_bounds()
+            idx = list(CHANNEL_STATES)
+            self._s_lo, self._s_hi = xlb[idx][:, None], xub[idx][:, None]
+            self._steps = np.arange(1, horizon + 1)[None, :] * (uub * dt)[:, None]     # (4, K)
 
     def __call__(self, u_hat: np.ndarray, x0: np.ndarray, relax: float = 0.0) -> np.ndarray | None:
         """Feasible inputs (K, 4) closest to ``u_hat`` (K, 4) from state ``x0``; None if a QP fails."""
+        if self._kernel and not relax:
+            s0 = x0[list(CHANNEL_STATES)][:, None]
+            lo = np.minimum(self._s_lo, s0 + self._steps) - s0
+            hi = np.maximum(self._s_hi, s0 - self._steps) - s0
+            u, converged = self._solver(u_hat.T, self._u_box[0], self._u_box[1], lo / self.dt, hi / self.dt)
+            if converged:
+                return u.T.copy()
         bounds = channel_bounds(self.limits, self.dt, self.k, x0[None], relax)
-        if self._kernel:
-            if relax:
-                u_lo = np.repeat(bounds.u_lo[:, None], self.k, 1)
-                u_hi = np.repeat(bounds.u_hi[:, None], self.k, 1)
-            else:
-                u_lo, u_hi = self._u_box
+        if self._kernel and relax:
+            u_lo = np.repeat(bounds.u_lo[:, None], self.k, 1)
+            u_hi = np.repeat(bounds.u_hi[:, None], self.k, 1)
             u, _, _, converged = channel_qp_kernel.solve_channels(
                 u_hat.T, u_lo, u_hi, bounds.lo[0] / self.dt, bounds.hi[0] / self.dt)
             if converged.all():
