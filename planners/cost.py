@@ -179,7 +179,7 @@ class RacingCost:
         self.horizon = horizon
         self._value = FastFunction(compile_function(stage_cost_function().map(horizon)))
         self._gn = FastFunction(compile_function(stage_gauss_newton_function().map(horizon)))
-        self._grad = None  # the game's kernels, compiled on first use
+        self._grad = None  # the game's kernels: compiled (or loaded) by load_game_kernels, else on first use
         self._hess = None
         gates = np.array([g.s for g in track.gates]) if track.gates else np.zeros(0)
         self._gate_s = gates
@@ -250,12 +250,20 @@ class RacingCost:
         r_u = e_u.reshape(k, NU, N_RES).transpose(0, 2, 1) * root[:, :, None]
         return e * root, r_x, r_u, l_x.copy()
 
+    def load_game_kernels(self) -> None:
+        """Compile (first time on this machine, ~0.3 s) or load the cached gradient and Hessian kernels the game
+        needs, so that a planner pays it at construction and not inside its first timed planning step."""
+        from planners.casadi_fast import FastFunction, compile_function
+
+        if self._grad is None:
+            self._grad = FastFunction(compile_function(stage_gradient_function().map(self.horizon)))
+        if self._hess is None:
+            self._hess = FastFunction(compile_function(stage_hessian_function().map(self.horizon)))
+
     def gradients(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> tuple[np.ndarray, np.ndarray]:
         """Per-stage ``dJ/dx`` (K, 11) and ``dJ/du`` (K, 4) at ``(xs = x[1..K], us)`` (fresh arrays)."""
         if self._grad is None:
-            from planners.casadi_fast import FastFunction, compile_function
-
-            self._grad = FastFunction(compile_function(stage_gradient_function().map(self.horizon)))
+            self.load_game_kernels()
         j_x, j_u = self._grad(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]), ctx.weights)
         return j_x.copy(), j_u.copy()
 
@@ -263,9 +271,7 @@ class RacingCost:
         """Per-stage gradient and exact second derivatives: ``j_x (K, 11)``, ``j_u (K, 4)``, ``j_xx (K, 11, 11)``,
         ``j_xu (K, 11, 4)``, ``j_uu (K, 4, 4)``, ``j_xp (K, 11, 3)`` (fresh arrays)."""
         if self._hess is None:
-            from planners.casadi_fast import FastFunction, compile_function
-
-            self._hess = FastFunction(compile_function(stage_hessian_function().map(self.horizon)))
+            self.load_game_kernels()
         k = self.horizon
         j_x, j_u, j_xx, j_xu, j_uu, j_xp = self._hess(xs, us, ctx.p_opp, self.track_params(xs[:, THETA]),
                                                       ctx.weights)

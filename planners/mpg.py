@@ -275,6 +275,8 @@ class MPGPlanner:
         self._crash = [SinglePlayerProblem(track, rules, replace(config, sqp=crash_sqp), timed) for _ in range(2)]
         k = config.model.horizon
         self._game_costs = {m: RacingCost(track, config.cost, m * k) for m in (1, 2)}  # kernels over m*K stages
+        for cost in self._game_costs.values():
+            cost.load_game_kernels()  # at start-up: a first-time compile inside plan() was a 0.5 s first step
         self.last: Plan | None = None
         self.last_result: MCPResult | None = None
         self._last_z: np.ndarray | None = None

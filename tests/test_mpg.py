@@ -172,6 +172,22 @@ def test_planner_plans_predicts_and_falls_back(monkeypatch):
     assert again.status is PlanStatus.FALLBACK and "exploded" in again.message and again.t0 == plan.t0
 
 
+def test_the_planner_compiles_everything_it_needs_before_its_first_step(monkeypatch):
+    """A kernel compiled (or even dlopen-ed) inside ``plan()`` made the first planning step ~0.5 s."""
+    import planners.casadi_fast as casadi_fast
+
+    track, rules = load_track("trefoil"), load_rules("low")
+    planner = MPGPlanner(track, rules, load_planner_config(), timed=True)
+    built = []
+    real = casadi_fast.compile_function
+    monkeypatch.setattr(casadi_fast, "compile_function",
+                        lambda fn, *a, **k: built.append(fn.name()) or real(fn, *a, **k))
+    for ego in (0, 1):  # one and two players, both roles
+        planner.plan(Observation(0.0, ego, (_player(track, 1.0, 1.5), _player(track, 1.6, 1.0)), attacker=0))
+    planner.plan(Observation(0.0, 0, (_player(track, 1.0, 1.5),), attacker=0))
+    assert built == []
+
+
 def test_time_trial_game_is_the_single_player_problem():
     """With one player the game is that player's optimal-control problem: its MCP solution is the MPC's."""
     track, rules = load_track("train_oval"), load_rules("high")
