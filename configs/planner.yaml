@@ -34,16 +34,18 @@ sqp:
   regularisation: 1.0e-6
   line_search_steps: 8
   qp_eps_abs: 1.0e-7
+  exact_hessian: false      # Gauss-Newton steps (the MPC planners); true: Newton where the Hessian is PD
 mpg:                      # the model predictive game (planners.mpg)
   tolerance: 1.0e-3       # natural residual of the game's MCP (gradient units: cost per m/s^3 of jerk)
   max_iterations: 30
   time_budget_s: 0.05
   best_response_sweeps: 1 # the defender's problem does not involve the attacker: one sweep is exact
   best_response_iterations: 20
-  best_response_cost_tolerance: 1.0e-4  # the MCP polishes the crash: 1e-5 -> 1e-4 cut the crash's SQP
-                          # iterations 37 -> 31 a plan, MCP iterations 8.0 -> 8.2, unconverged 52 -> 48 of 1250,
-                          # same equilibrium on bench_mpg's states, untimed (plans within 0.6 mm at p90; 6
-                          # of 1250 in another basin)
+  best_response_cost_tolerance: 1.0e-7  # the crash's SQPs converge (Newton steps, below) and hand the MCP
+  best_response_step_tolerance: 0.001   # a KKT point with its multipliers: on bench_mpg's 1250 plans MCP
+  best_response_exact_hessian: true     # iterations 8.0 -> 1.4, unconverged 54 -> 10, p50 18.0 -> 16.5 ms
+                          # (1e-4 / 0.05 / Gauss-Newton before; see planners.mpg._best_responses)
+  reschedule_tolerance: 1.0e-3  # q_c moved by more along the best response: solve it again on that schedule
   multistart_distance_m: 0.3  # near the defender, try a fresh start for the attacker's best response too
 lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   enabled: true

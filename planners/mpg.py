@@ -28,14 +28,17 @@ import weakref
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.optimize import nnls
 
-from planners.cost import W_QCOL, RacingCost, StageContext
+from planners.cost import W_QC, W_QCOL, RacingCost, StageContext
 from planners.dynamics import NU, NX, POS, THETA
 from planners.mcp import MCPResult, natural_residual, solve_mcp
 from planners.mpc import _NO_OPPONENT, SinglePlayerProblem
 from planners.plan import Observation, Plan, PlanStatus
 from planners.planner_config import PlannerConfig
+from planners.qp import DenseQP
 from planners.rules import Rules
+from planners.sqp import condensed_hessian
 from planners.track import Track
 
 #: The state components the stage cost depends on (position, velocity, progress, progress rate); its Hessian is
@@ -110,7 +113,6 @@ class GameMCP:
         self.lb = np.concatenate([np.tile(ulb, k)] * m + [np.zeros(2 * m * nc)])
         self.ub = np.concatenate([np.tile(uub, k)] * m + [np.full(2 * m * nc, np.inf)])
         self.z0 = np.clip(np.asarray(z0, dtype=float), self.lb, self.ub)
-        self._stage = np.arange(k)
         self._su_cost3 = np.ascontiguousarray(self._su3[:, _COST_STATES, :])
         self._su_cost = self._su_cost3.reshape(-1, nu)
         self._su_pos3 = np.ascontiguousarray(self._su3[:, POS, :])
@@ -186,9 +188,7 @@ class GameMCP:
         h_xp = j_xp[:, _COST_STATES, :].reshape(m, k, n_cost, 3)
         for i in range(m):
             rows = slice(i * nu, (i + 1) * nu)
-            own = self._su_cost.T @ np.matmul(h[i], self._su_cost3).reshape(k * n_cost, nu)
-            own.reshape(k, NU, k, NU)[self._stage, :, self._stage, :] += j_uu[i * k:(i + 1) * k]
-            jac[rows, rows] = own
+            jac[rows, rows] = condensed_hessian(h[i], j_uu[i * k:(i + 1) * k], self._su_cost, self._su_cost3)
             if m == 2 and np.any(h_xp[i]):
                 j = 1 - i
                 jac[rows, j * nu:(j + 1) * nu] = self._su_cost.T @ np.matmul(h_xp[i], self._su_pos3).reshape(
@@ -209,6 +209,50 @@ class GameMCP:
         z0 = np.concatenate([z[i * self.nu:(i + 1) * self.nu], mu_lo, mu_hi])
         opp = None if opponent_positions is None else np.ascontiguousarray(opponent_positions, dtype=float)
         return GameMCP(self.problem, cost, [self.players[i]], z0, opp)
+
+    def with_multiplier_estimates(self, z: np.ndarray, active_tol: float = 1e-6) -> np.ndarray:
+        """``z`` with every player's multipliers replaced by the first-order estimate at its decisions.
+
+        Stationarity reads ``F_u = grad_u J^i - C^T (mu_lo - mu_hi)``: zero for the inputs off their bounds,
+        ``>= 0`` / ``<= 0`` for those at their lower / upper bounds (within ``active_tol``). The estimate is the
+        least-squares fit of the former subject to the latter and ``mu >= 0``, nonzero only on the constraint
+        rows within ``active_tol`` of a bound: a small QP, with a tiny ridge that picks the smallest multipliers
+        where the free inputs leave them undetermined.
+
+        The crash's SQP answers come without multipliers; the previous equilibrium's, kept there, are wrong
+        where the active set changed, and the MCP started far from a solution at a nearly optimal primal point
+        (natural residual ~0.3 where the SQP's own was 1e-4) and could wander off to a worse one.
+        """
+        m, nu, nc = self.n_players, self.nu, self.nc
+        out = np.asarray(z, dtype=float).copy()
+        out[m * nu:] = 0.0
+        grad = self.F(out)  # multipliers zero: the inputs' rows are the cost gradient
+        for i in range(m):
+            u = out[i * nu:(i + 1) * nu]
+            g = grad[i * nu:(i + 1) * nu]
+            rows = self._c0[i] + u @ self._c.T
+            act_lo = np.flatnonzero(rows - self._lo[i] <= active_tol)
+            act_hi = np.flatnonzero(self._hi[i] - rows <= active_tol)
+            n_act = len(act_lo) + len(act_hi)
+            if not n_act:
+                continue
+            a = np.hstack([self._c[act_lo].T, -self._c[act_hi].T])           # F_u = g - a mu
+            at_lo = u <= self.lb[i * nu:(i + 1) * nu] + active_tol
+            at_hi = u >= self.ub[i * nu:(i + 1) * nu] - active_tol
+            free = ~(at_lo | at_hi)
+            a_f = a[free]
+            h = 2.0 * a_f.T @ a_f
+            h[np.diag_indices(n_act)] += 1e-12 * max(1.0, float(np.trace(h)))
+            bound = at_lo | at_hi
+            qp = DenseQP(n_act, a[bound])
+            mu = qp.solve(-2.0 * a_f.T @ g[free], np.where(at_hi[bound], g[bound], -np.inf),
+                          np.where(at_lo[bound], g[bound], np.inf), np.zeros(n_act), np.full(n_act, np.inf), h=h)
+            if mu is None:  # the sign conditions cannot all hold: the plain non-negative fit
+                mu, _ = nnls(a_f, g[free])
+            base = m * nu + 2 * i * nc
+            out[base + act_lo] = mu[:len(act_lo)]
+            out[base + nc + act_hi] = mu[len(act_lo):]
+        return out
 
     def join(self, parts: dict[int, np.ndarray]) -> np.ndarray:
         """The joint ``z`` from each player's own-block solution (layout of :meth:`player_mcp`)."""
@@ -251,9 +295,10 @@ class MPGPlanner:
     """``mpg``: plays its part of a local Nash equilibrium of the two-player game, and predicts the opponent by it.
 
     Each planning step: (1) a crash point — one Gauss-Seidel sweep of best responses (each player's own
-    problem by the SQP, the defender first; its problem does not involve the attacker), warm-started from the
-    previous equilibrium shifted in time; (2) the game's MCP (:class:`GameMCP`) solved from there by the
-    semismooth Newton method of ``planners.mcp`` to the configured natural residual, within the time budget.
+    problem by the SQP, with Newton steps and multiplier estimates, the defender first; its problem does not
+    involve the attacker), warm-started from the previous equilibrium shifted in time; (2) the game's MCP
+    (:class:`GameMCP`) solved from there by the semismooth Newton method of ``planners.mcp`` to the configured
+    natural residual, within the time budget.
     When the MCP does not reach its tolerance, the better (lower natural residual) of its best iterate and the
     crash point is played, with status MAX_ITER / TIME_LIMIT and its residual in ``Plan.extras``, as the MPC
     does with an unconverged SQP; a solver exception or a non-finite point keeps the previous plan (FALLBACK),
@@ -271,7 +316,9 @@ class MPGPlanner:
         mpg = config.mpg
         crash_sqp = replace(config.sqp, max_iterations=mpg.best_response_iterations,
                             max_iterations_cold=max(config.sqp.max_iterations_cold, mpg.best_response_iterations),
-                            cost_tolerance=mpg.best_response_cost_tolerance)
+                            cost_tolerance=mpg.best_response_cost_tolerance,
+                            exact_hessian=mpg.best_response_exact_hessian,
+                            step_tolerance=mpg.best_response_step_tolerance)
         self._crash = [SinglePlayerProblem(track, rules, replace(config, sqp=crash_sqp), timed) for _ in range(2)]
         k = config.model.horizon
         self._game_costs = {m: RacingCost(track, config.cost, m * k) for m in (1, 2)}  # kernels over m*K stages
@@ -330,7 +377,8 @@ class MPGPlanner:
         players, z_u = [], []
         for slot in range(len(order)):
             if blocks and slot in blocks:
-                block, us0 = blocks[slot], guesses[slot]
+                block = blocks[slot]
+                us0 = self.problem.sqp.make_feasible(block.x0, guesses[slot])
             else:
                 block, us0 = self._block(obs, order, slot, guesses[slot])
             players.append(block)
@@ -363,6 +411,13 @@ class MPGPlanner:
         response is computed: the attacker then answers the defender's equilibrium trajectory itself. (Against
         the SQP's defender, which the MCP still moves by up to ~0.1 m, the attacker's stiff collision term left
         its best response far from stationary, and its MCP block took many Newton iterations or none converged.)
+
+        Each best response is the SQP (Newton steps, ``mpg.best_response_exact_hessian``) on exactly the
+        problem of that player's block of the MCP (its weights scheduled from the same guess), and it hands the
+        MCP its multipliers too (:meth:`GameMCP.with_multiplier_estimates`): the MCP then starts at a KKT
+        point of each block to the SQP's accuracy and mostly only polishes it. The MCP's semismooth Newton
+        method, globalised on the merit ``|Phi|^2``, stalls at that merit's non-KKT stationary points where the
+        Hessian is indefinite, as near the track's sharper turns; the SQP descends the cost itself.
         """
         k = self.problem.model.horizon
         s = self.settings
@@ -385,21 +440,41 @@ class MPGPlanner:
                 else:
                     p_opp = np.tile(_NO_OPPONENT, (k, 1))
                 collision = attacker and bool(others)
-                res = pb.solve(obs.t, x0, p_opp, attacker=attacker, collision=collision, v_theta_opp=0.0,
-                               us_guess=guesses[idx], time_budget_s=self._remaining(deadline))
+                # The player's block of the game is the problem its SQP solves: the contouring weight's schedule
+                # (q_c along theta) from the same guess. (Re-scheduled along the SQP's answer after it, the MCP
+                # had a different problem to solve from there, natural residual ~1-6 at its start, and stalled
+                # on some: its merit's non-KKT stationary points where the Hessian is indefinite.)
+                block, _ = self._block(obs, order, slot, guesses[idx])
+                blocks[slot] = block
+                ctx = StageContext(np.ascontiguousarray(p_opp), block.ctx.weights)
+                res = self._best_response(pb, x0, guesses[idx], ctx, deadline)
                 if collision and res.status.has_new_plan and self._near(res.xs[1:, POS], p_opp):
                     # Near the opponent the attacker's problem has several local optima (which side, before or
                     # behind); the equilibrium's own basin need not hold the best one. Try a fresh start too.
-                    fresh = pb.solve(obs.t, x0, p_opp, attacker=attacker, collision=collision, v_theta_opp=0.0,
-                                     us_guess=np.zeros((k, NU)), time_budget_s=self._remaining(deadline))
+                    fresh = self._best_response(pb, x0, np.zeros((k, NU)), ctx, deadline)
                     if fresh.status.has_new_plan and fresh.cost < res.cost:
                         res = fresh
                 if res.status.has_new_plan:
+                    # Where the answer moved the schedule (a cold start, a gate coming into the horizon), the
+                    # problem scheduled along the answer, as a warm-started MPC would have it next step: the SQP
+                    # again, from its answer (a few Newton steps). From a cold start the warm guess's schedule
+                    # alone settled the attacker in worse basins (tests/test_mpg.py's best-response check).
+                    moved, _ = self._block(obs, order, slot, res.us)
+                    q_c = block.ctx.weights[:, W_QC]
+                    if np.max(np.abs(moved.ctx.weights[:, W_QC] - q_c)) > s.reschedule_tolerance * np.max(q_c):
+                        block = blocks[slot] = moved
+                        ctx = StageContext(np.ascontiguousarray(p_opp), block.ctx.weights)
+                        again = self._best_response(pb, x0, res.us, ctx, deadline)
+                        if again.status.has_new_plan:
+                            res = again
                     guesses[idx] = res.us
                     trajectories[idx] = res.xs
+                    alone = GameMCP(self.problem, self._game_costs[1], [block],
+                                    np.concatenate([res.us.ravel(), mus[idx]]), p_opp if collision else None)
+                    mus[idx] = alone.with_multiplier_estimates(alone.z0)[alone.nu:]
                 if others and not collision:
                     # The defender: solve its own block of the game exactly, with its own MCP.
-                    block, us0 = self._block(obs, order, slot, guesses[idx])
+                    us0 = pb.sqp.make_feasible(x0, guesses[idx])
                     own = GameMCP(self.problem, self._game_costs[1], [block], np.concatenate([us0.ravel(), mus[idx]]))
                     r = solve_mcp(own.F, own.J, own.lb, own.ub, own.z0, tol=s.tolerance, max_iter=s.max_iterations,
                                   time_limit=self._remaining(deadline))
@@ -411,12 +486,18 @@ class MPGPlanner:
                     else:
                         guesses[idx] = us0
                         solved.pop(slot, None)
-                    blocks[slot] = block
-                else:
-                    blocks.pop(slot, None)
         game = self._game(obs, order, [guesses[idx] for idx in order], [mus[idx] for idx in order], blocks)
         game.solved_blocks = solved
         return game
+
+    def _best_response(self, pb: SinglePlayerProblem, x0: np.ndarray, us_guess: np.ndarray, ctx: StageContext,
+                       deadline: float | None):
+        """The crash SQP's answer from ``us_guess`` to the problem of ``ctx`` (a player's block's weights, the
+        opponent's positions), within what is left of the planning step."""
+        s = pb.config.sqp
+        iterations = s.max_iterations_cold if not np.any(us_guess) else s.max_iterations
+        budget = self._remaining(deadline) if self.timed else float("inf")
+        return pb.sqp.solve(x0, us_guess, ctx, iterations, budget)
 
     def _remaining(self, deadline: float | None) -> float | None:
         """Seconds left before ``deadline`` (at least a tenth of the budget, as the MCP solve gets), or None."""

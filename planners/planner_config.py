@@ -110,6 +110,7 @@ class SQPSettings:
     regularisation: float      # added to the Gauss-Newton Hessian's diagonal
     line_search_steps: int     # backtracking halvings before a step is rejected
     qp_eps_abs: float          # proxsuite absolute tolerance
+    exact_hessian: bool        # Newton steps (the exact Hessian where positive definite), else Gauss-Newton
 
     def __post_init__(self):
         require(self.max_iterations >= 1, "max_iterations", "must be >= 1")
@@ -130,6 +131,10 @@ class MPGSettings:
     best_response_sweeps: int     # Gauss-Seidel sweeps of SQP best responses for the crash point
     best_response_iterations: int         # SQP iterations per best response
     best_response_cost_tolerance: float   # the SQP's relative stopping tolerance there (tighter than the MPC's)
+    best_response_exact_hessian: bool     # the SQP takes Newton steps there (SQPSettings.exact_hessian)
+    best_response_step_tolerance: float   # ... and stops when its steps are below this (m/s^3)
+    reschedule_tolerance: float   # a best response is solved again along its own q_c schedule when that
+                                  # moved by more than this fraction of the largest q_c
     multistart_distance_m: float  # the attacker's best response is also started afresh when its plan comes
                                   # within the planned collision radius plus this of the defender
 
@@ -140,6 +145,8 @@ class MPGSettings:
         require(self.best_response_sweeps >= 1, "best_response_sweeps", "must be >= 1")
         require(self.best_response_iterations >= 1, "best_response_iterations", "must be >= 1")
         require(self.best_response_cost_tolerance > 0, "best_response_cost_tolerance", "must be positive")
+        require(self.best_response_step_tolerance > 0, "best_response_step_tolerance", "must be positive")
+        require(self.reschedule_tolerance >= 0, "reschedule_tolerance", "must be >= 0")
         require(self.multistart_distance_m >= 0, "multistart_distance_m", "must be >= 0")
 
 

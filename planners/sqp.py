@@ -41,6 +41,23 @@ class SQPResult:
     message: str = ""
 
 
+def condensed_hessian(j_xx_cost: np.ndarray, j_uu: np.ndarray, su_cost: np.ndarray, su_cost3: np.ndarray
+                      ) -> np.ndarray:
+    """``d^2 J / dU^2`` of ``J = sum_k l_k(x_k(U), u_k)`` with the states affine in ``U`` (``x = Sx x0 + Su U``) and
+    no state-input cross terms: ``Su_C^T blockdiag(l_xx) Su_C + blockdiag(l_uu)`` (4K, 4K).
+
+    ``j_xx_cost`` (K, c, c): per-stage Hessians in the state components the cost involves (``_COST_STATES``);
+    ``su_cost`` (K c, 4K) and ``su_cost3`` (K, c, 4K) those rows of ``Su``; ``j_uu`` (K, 4, 4). The one
+    condensation of the exact Hessian: the SQP's Newton model and the game's Jacobian blocks both use it.
+    """
+    k, c, _ = j_xx_cost.shape
+    n = su_cost.shape[1]
+    own = su_cost.T @ np.matmul(j_xx_cost, su_cost3).reshape(k * c, n)
+    stage = np.arange(k)
+    own.reshape(k, NU, k, NU)[stage, :, stage, :] += j_uu
+    return own
+
+
 class GaussNewtonSQP:
     """Solver for ``min_U J(X(U), U)`` subject to the actuation limits; one instance per problem shape."""
 
@@ -54,6 +71,9 @@ class GaussNewtonSQP:
         self.sx, self.su = model.condensed
         self._su3 = self.su.reshape(k, NX, k * NU)
         self._su3_cost = np.ascontiguousarray(self._su3[:, _COST_STATES, :])
+        self._su_cost = self._su3_cost.reshape(-1, k * NU)
+        if settings.exact_hessian:
+            cost.load_game_kernels()  # the Hessian kernels, at construction rather than in the first solve
         self._idx = limits.constrained_states()
         rows = (np.arange(k)[:, None] * NX + self._idx[None, :]).ravel()
         self._c = np.ascontiguousarray(self.su[rows])
@@ -113,9 +133,17 @@ class GaussNewtonSQP:
         status, message = PlanStatus.MAX_ITER, ""
         iterations = 0
         for iterations in range(1, max_iterations + 1):
-            grad, hess = self.linearise(xs, us, ctx)
             c_now = xs[:, self._idx]
-            step = self._qp_step(hess, grad, us, (lb - c_now).ravel(), (ub - c_now).ravel())
+            step = None
+            if s.exact_hessian:
+                # Newton where the exact Hessian is positive definite (the QP's Cholesky succeeds), else
+                # Gauss-Newton, which neglects the track's curvature and crawled near some minima. (Raising the
+                # negative curvature to a floor, or shifting the whole Hessian, measured slower in MPG's crash.)
+                grad, hess = self.newton_model(xs, us, ctx)
+                step = self._qp_step(hess, grad, us, (lb - c_now).ravel(), (ub - c_now).ravel())
+            if step is None:
+                grad, hess = self.linearise(xs, us, ctx)
+                step = self._qp_step(hess, grad, us, (lb - c_now).ravel(), (ub - c_now).ravel())
             if step is None:
                 if iterations == 1:
                     return SQPResult(us, self._with_x0(x0, xs), cost, iterations, PlanStatus.FAILED,
@@ -167,6 +195,16 @@ class GaussNewtonSQP:
         q_input[:, :3] = ctx.weights[:, W_QJ, None]
         q_input[:, 3] = ctx.weights[:, W_QDV]
         hess[self._diag] += 2.0 * q_input.ravel() + self.settings.regularisation
+        return grad, hess
+
+    def newton_model(self, xs: np.ndarray, us: np.ndarray, ctx: StageContext) -> tuple[np.ndarray, np.ndarray]:
+        """Gradient (4K,) of the cost in ``U`` and its exact Hessian (4K, 4K) plus the regularisation, at
+        ``(xs = x[1..K], us)``; not necessarily positive definite."""
+        j_x, j_u, j_xx, _, j_uu, _ = self.cost.hessians(xs, us, ctx)
+        grad = self.su.T @ j_x.ravel() + j_u.ravel()
+        hess = condensed_hessian(j_xx[:, _COST_STATES[:, None], _COST_STATES[None, :]], j_uu,
+                                 self._su_cost, self._su3_cost)
+        hess[self._diag] += self.settings.regularisation
         return grad, hess
 
     def _qp_step(self, hess, grad, us, c_lb, c_ub) -> np.ndarray | None:

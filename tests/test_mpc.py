@@ -34,24 +34,26 @@ def _random_state(track, rng):
     return x0
 
 
-def _solve_tight(problem, x0, ctx):
+def _solve_tight(problem, x0, ctx, exact_hessian=False):
     sqp = problem.sqp
     original = sqp.settings
-    sqp.settings = replace(original, step_tolerance=1e-10, cost_tolerance=1e-14, line_search_steps=40)
+    sqp.settings = replace(original, step_tolerance=1e-10, cost_tolerance=1e-14, line_search_steps=40,
+                           exact_hessian=exact_hessian)
     try:
         return sqp.solve(x0, np.zeros((20, 4)), ctx, max_iterations=500, time_budget_s=30.0)
     finally:
         sqp.settings = original
 
 
+@pytest.mark.parametrize("exact_hessian", [False, True], ids=["gauss-newton", "newton"])
 @pytest.mark.parametrize("seed", range(4))
-def test_sqp_reaches_the_ipopt_optimum_without_opponent(problem, seed):
+def test_sqp_reaches_the_ipopt_optimum_without_opponent(problem, seed, exact_hessian):
     """Without the (nonconvex) collision term the problem has one optimum: both solvers must find it."""
     rng = np.random.default_rng(seed)
     x0 = _random_state(problem.track, rng)
     ctx = problem.cost.context(x0[9] + 2.0 * problem.times, np.tile([0, 0, 1e3], (20, 1)), attacker=True,
                                v_max=2.75, r_col=0.5)
-    ours = _solve_tight(problem, x0, ctx)
+    ours = _solve_tight(problem, x0, ctx, exact_hessian)
     ref = solve_with_ipopt(problem.sqp, x0, np.zeros((20, 4)), ctx)
     assert ref.status == "Solve_Succeeded" and ours.status is PlanStatus.OK
     assert ours.cost == pytest.approx(ref.cost, rel=1e-8, abs=1e-8)
@@ -59,8 +61,9 @@ def test_sqp_reaches_the_ipopt_optimum_without_opponent(problem, seed):
     assert np.all(problem.limits.h(ours.xs[1:], ours.us) >= -1e-7)
 
 
+@pytest.mark.parametrize("exact_hessian", [False, True], ids=["gauss-newton", "newton"])
 @pytest.mark.parametrize("seed", range(4))
-def test_sqp_solution_is_a_local_optimum_for_ipopt_with_an_opponent(problem, seed):
+def test_sqp_solution_is_a_local_optimum_for_ipopt_with_an_opponent(problem, seed, exact_hessian):
     """With an opponent close ahead the collision term makes the problem nonconvex, and the two solvers may
     settle in different local optima from the same guess; IPOPT started at the SQP's answer must find no
     better point nearby (it satisfies the KKT conditions)."""
@@ -69,7 +72,7 @@ def test_sqp_solution_is_a_local_optimum_for_ipopt_with_an_opponent(problem, see
     x0 = _random_state(track, rng)
     p_opp = track.position(x0[9] + 0.8 + 2.0 * problem.times) + np.array([0.05, -0.05, 0.0])
     ctx = problem.cost.context(x0[9] + 2.0 * problem.times, p_opp, attacker=True, v_max=2.75, r_col=0.5)
-    ours = _solve_tight(problem, x0, ctx)
+    ours = _solve_tight(problem, x0, ctx, exact_hessian)
     assert ours.status is PlanStatus.OK
     check = solve_with_ipopt(problem.sqp, x0, ours.us, ctx)
     assert check.status == "Solve_Succeeded"
@@ -78,6 +81,34 @@ def test_sqp_solution_is_a_local_optimum_for_ipopt_with_an_opponent(problem, see
     # the collision penalty is really in play
     gaps = np.linalg.norm(ours.xs[1:, 0:3] - p_opp, axis=1)
     assert gaps.min() < 1.0
+
+
+def test_the_newton_model_is_the_costs_gradient_and_hessian(problem):
+    """The exact model (compiled second derivatives, condensed) against the Gauss-Newton path's gradient and
+    central finite differences, with the (nonconvex) collision term in play."""
+    sqp, track = problem.sqp, problem.track
+    rng = np.random.default_rng(7)
+    x0 = _random_state(track, rng)
+    us = rng.normal(scale=2.0, size=(20, 4))
+    p_opp = sqp.rollout(x0, us)[:, 0:3] + np.array([0.3, -0.2, 0.1])
+    ctx = problem.cost.context(x0[9] + 2.0 * problem.times, p_opp, attacker=True, v_max=2.75, r_col=0.5)
+    grad, hess = sqp.newton_model(sqp.rollout(x0, us), us, ctx)
+    hess = hess - sqp.settings.regularisation * np.eye(80)
+    grad_gn, _ = sqp.linearise(sqp.rollout(x0, us), us, ctx)
+    np.testing.assert_allclose(grad, grad_gn, rtol=1e-9, atol=1e-9)
+    h = 1e-5
+    fd_grad, fd_hess = np.empty(80), np.empty((80, 80))
+    for i in range(80):
+        e = np.zeros(80)
+        e[i] = h
+        up, down = us + e.reshape(20, 4), us - e.reshape(20, 4)
+        fd_grad[i] = (problem.cost.value(sqp.rollout(x0, up), up, ctx)
+                      - problem.cost.value(sqp.rollout(x0, down), down, ctx)) / (2 * h)
+        fd_hess[:, i] = (sqp.newton_model(sqp.rollout(x0, up), up, ctx)[0]
+                         - sqp.newton_model(sqp.rollout(x0, down), down, ctx)[0]) / (2 * h)
+    np.testing.assert_allclose(grad, fd_grad, rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(hess, fd_hess, rtol=1e-5, atol=1e-5 * np.abs(hess).max())
+    assert np.linalg.eigvalsh(hess)[0] < 0  # indefinite here (the collision term): not only a convex model
 
 
 def test_default_tolerances_are_close_to_the_optimum(problem):

@@ -172,6 +172,26 @@ def test_planner_plans_predicts_and_falls_back(monkeypatch):
     assert again.status is PlanStatus.FALLBACK and "exploded" in again.message and again.t0 == plan.t0
 
 
+def test_multiplier_estimates_recover_the_equilibriums_multipliers():
+    """At an equilibrium with active state limits and inputs at their bounds, the first-order multiplier
+    estimate (what the crash hands the MCP with its SQP answers) is the MCP's own multipliers."""
+    track = load_track("lemniscate")
+    planner = MPGPlanner(track, load_rules("high"), _patient(load_planner_config()), timed=False)
+    obs = Observation(0.0, 0, (_player(track, 2.0, 5.0, 0.15), _player(track, 2.45, 2.0)), attacker=0)
+    mcp = planner.build_mcp(obs)
+    res = solve_mcp(mcp.F, mcp.J, mcp.lb, mcp.ub, mcp.z0, tol=1e-10, max_iter=400)
+    assert res.status == "solved"
+    nu = mcp.n_players * mcp.nu
+    assert np.count_nonzero(res.z[nu:] > 1e-6) >= 2                                     # limits active ...
+    assert np.count_nonzero((res.z[:nu] <= mcp.lb[:nu]) | (res.z[:nu] >= mcp.ub[:nu])) >= 1  # ... and bounds
+    dropped = res.z.copy()
+    dropped[nu:] = 0.0
+    assert natural_residual(dropped, mcp.F(dropped), mcp.lb, mcp.ub) > 1e-2
+    est = mcp.with_multiplier_estimates(dropped)
+    np.testing.assert_allclose(est[nu:], res.z[nu:], rtol=1e-9, atol=1e-6)  # multipliers up to ~1e3 here
+    assert natural_residual(est, mcp.F(est), mcp.lb, mcp.ub) <= 1e-7
+
+
 def test_the_planner_compiles_everything_it_needs_before_its_first_step(monkeypatch):
     """A kernel compiled (or even dlopen-ed) inside ``plan()`` made the first planning step ~0.5 s."""
     import planners.casadi_fast as casadi_fast
