@@ -234,7 +234,7 @@ class GameMCP:
             act_lo = np.flatnonzero(rows - self._lo[i] <= active_tol)
             act_hi = np.flatnonzero(self._hi[i] - rows <= active_tol)
             n_act = len(act_lo) + len(act_hi)
-            if not n_act:
+            if not n_act or not np.all(np.isfinite(g)):
                 continue
             a = np.hstack([self._c[act_lo].T, -self._c[act_hi].T])           # F_u = g - a mu
             at_lo = u <= self.lb[i * nu:(i + 1) * nu] + active_tol
@@ -244,7 +244,9 @@ class GameMCP:
             h = 2.0 * a_f.T @ a_f
             h[np.diag_indices(n_act)] += 1e-12 * max(1.0, float(np.trace(h)))
             bound = at_lo | at_hi
-            qp = DenseQP(n_act, a[bound])
+            # exact active set or the plain fit below: proxsuite, the DenseQP's fallback, ran for seconds on
+            # some of these (unbounded multipliers) and hung a HIL planner
+            qp = DenseQP(n_act, a[bound], fallback=False)
             mu = qp.solve(-2.0 * a_f.T @ g[free], np.where(at_hi[bound], g[bound], -np.inf),
                           np.where(at_lo[bound], g[bound], np.inf), np.zeros(n_act), np.full(n_act, np.inf), h=h)
             if mu is None:  # the sign conditions cannot all hold: the plain non-negative fit

@@ -27,6 +27,7 @@ from scipy.linalg import lapack
 
 _FEAS_TOL = 1e-9   # bound violation accepted, relative to max(1, |bound|)
 _DUAL_TOL = 1e-10  # multiplier of the wrong sign accepted
+_PROXSUITE_MAX_ITER, _PROXSUITE_MAX_ITER_IN = 1000, 100  # the fallback's work bound (outer x inner iterations)
 
 
 def _solve_small(a: np.ndarray, b: np.ndarray) -> np.ndarray | None:
@@ -48,7 +49,7 @@ class DenseQP:
     """Repeated solves of QPs of one shape: ``n`` variables, general rows ``C`` (m, n), a box on every variable."""
 
     def __init__(self, n: int, c: np.ndarray, eps_abs: float = 1e-7, constant_hessian: np.ndarray | None = None,
-                 max_changes: int | None = None):
+                 max_changes: int | None = None, fallback: bool = True):
         self.n, self.m = n, c.shape[0]
         self._a = np.vstack([np.eye(n), np.asarray(c, dtype=float)])  # all constraint rows
         self._c = aligned_empty(c.shape)
@@ -59,6 +60,7 @@ class DenseQP:
         self._linv_const = self._factor(constant_hessian) if constant_hessian is not None else None
         self._h_const = None if constant_hessian is None else np.array(constant_hessian, dtype=float)
         self._fallback = None
+        self._use_fallback = fallback  # False: None when the active set does not settle (no proxsuite)
         self.changes = 0
         self.fallbacks = 0
 
@@ -98,7 +100,7 @@ class DenseQP:
         if x is None and self._working:
             self._working = []  # a working set carried over from a different problem can mislead: start cold
             x = self._active_set(linv, q, lo, hi)
-        if x is not None:
+        if x is not None or not self._use_fallback:
             return x
         self.fallbacks += 1
         return self._with_proxsuite(self._h_const if h is None else h, g, lo, hi, linv, q)
@@ -188,7 +190,11 @@ class DenseQP:
             self._fallback.settings.eps_abs = self.eps_abs
             self._fallback.settings.eps_rel = 0.0
             self._fallback.settings.verbose = False
-            self._fallback.settings.max_iter = 20_000  # an infeasible problem must fail fast, not spin
+            # An infeasible problem must fail fast, not spin: proxsuite counts max_iter outer iterations of up to
+            # max_iter_in inner ones each; 20 000 x its default 1500 spun for seconds on a 5-variable infeasible
+            # QP (and hung a planner); 1000 x 100 answers that one in ~5 ms.
+            self._fallback.settings.max_iter = _PROXSUITE_MAX_ITER
+            self._fallback.settings.max_iter_in = _PROXSUITE_MAX_ITER_IN
         qp = self._fallback
         qp.init(np.asarray(h, dtype=float), g, None, None, self._c, lo[n:], hi[n:], lo[:n], hi[:n])
         qp.solve()

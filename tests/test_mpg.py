@@ -190,6 +190,15 @@ def test_multiplier_estimates_recover_the_equilibriums_multipliers():
     est = mcp.with_multiplier_estimates(dropped)
     np.testing.assert_allclose(est[nu:], res.z[nu:], rtol=1e-9, atol=1e-6)  # multipliers up to ~1e3 here
     assert natural_residual(est, mcp.F(est), mcp.lb, mcp.ub) <= 1e-7
+    # Away from a KKT point (the first two stages' inputs pushed to their bounds) the sign conditions cannot all
+    # hold: still an answer, non-negative (a HIL planner hung on such a point while the fit's QP fell back to
+    # proxsuite).
+    off = dropped.copy()
+    for i in range(mcp.n_players):
+        first = slice(i * mcp.nu, i * mcp.nu + 8)
+        off[first] = np.where(np.arange(8) % 2, mcp.ub[first], mcp.lb[first])
+    est_off = mcp.with_multiplier_estimates(off)
+    assert np.all(np.isfinite(est_off)) and np.all(est_off[nu:] >= 0)
 
 
 def test_the_planner_compiles_everything_it_needs_before_its_first_step(monkeypatch):

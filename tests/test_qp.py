@@ -88,6 +88,25 @@ def test_constant_hessian_shortcut_and_infeasible_problem():
     assert DenseQP(10, c).solve(g, l_, u_, lb, ub, h=-h) is None
 
 
+def test_an_infeasible_problem_is_answered_none_and_the_fallback_is_bounded():
+    """Rows that are zero with bounds excluding zero (as the MPG's multiplier fit met them in a HIL race): no
+    solution. The proxsuite fallback's work is bounded (it spun for seconds on this one, hanging a planner),
+    and without the fallback the active set alone answers."""
+    h = 0.02 * np.minimum.outer(np.arange(1, 6), np.arange(1, 6)).astype(float)
+    h[4, :4] = h[:4, 4] = -h[4, :4]
+    h[4, 4] = 0.4
+    h += 1e-12 * np.eye(5)
+    g = np.array([0.0654, 0.2107, 0.6003, 1.1867, -5.8679])
+    c = np.zeros((3, 5))
+    lo, hi = np.array([-25.9, 3.01, 3.16]), np.full(3, np.inf)
+    bare = DenseQP(5, c, fallback=False)
+    assert bare.solve(g, lo, hi, np.zeros(5), np.full(5, np.inf), h=h) is None and bare.fallbacks == 0
+    qp = DenseQP(5, c)
+    assert qp.solve(g, lo, hi, np.zeros(5), np.full(5, np.inf), h=h) is None and qp.fallbacks == 1
+    info = qp._fallback.results.info
+    assert info.iter_ext <= 1000 and info.iter <= 1000 * 100 + 1000
+
+
 def test_dependent_bounds_are_handled():
     """A general row equal to a box row (linearly dependent when both are active) still gives the optimum."""
     n = 6
