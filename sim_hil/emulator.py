@@ -1,10 +1,11 @@
 """The HIL emulator: every drone's rigid body, flight controller and the mocap system, in one process on the
 wall clock (``time.monotonic_ns``, shared by every process of a race on one machine).
 
-One loop, paced by the IMU period: it sleeps in ``select`` on the flight controllers' MAVLink sockets (so
-commands take effect the moment they arrive), integrates the physics in ``physics_dt_s`` steps up to the
-current IMU tick, lets each flight controller send its sensor messages, captures mocap poses every mocap
-period and publishes them ``latency_s`` later over Zenoh, and publishes the ground truth. When the machine
+One loop, paced by the IMU period: it sleeps in ``select`` on the flight controllers' MAVLink sockets; at each
+IMU tick it captures mocap poses (every mocap period; published ``latency_s`` later over Zenoh, at once
+without latency), lets each flight controller send its sensor messages, publishes the ground truth, and then
+integrates the physics in ``physics_dt_s`` steps one IMU period ahead with the commands received so far (they
+act from the next tick on, as a flight controller's motor update does). When the machine
 stalls the loop it catches up (at most ``max_catch_up_steps`` steps at once, then it slips the clock and counts
 the slip).
 
@@ -141,6 +142,7 @@ class Emulator:
         next_tick = start + period
         next_mocap = next_tick
         next_truth = next_tick
+        self._integrate(dt, sub, start)  # the bodies are integrated one IMU period ahead: to next_tick
         while not self.stop.is_set():
             now = time.monotonic_ns()
             deadline = next_tick if not self._pending else min(next_tick, self._pending[0][0])
@@ -162,13 +164,11 @@ class Emulator:
                 next_mocap = max(next_mocap, next_tick)
                 next_truth = max(next_truth, next_tick)
             while next_tick <= now:
-                for d in self.drones:
-                    for _ in range(sub):
-                        report = d.quad.step(dt)
-                        if report.touchdown_speed is not None:
-                            self._touchdown(d, report.touchdown_speed, report.crashed, now)
-                # the cameras see the bodies at the tick: capture (and, without latency, publish) before the
-                # flight controllers spend time encoding their sensor messages
+                # The bodies are at next_tick already (integrated ahead, below): the cameras see them at the
+                # tick and, without latency, the pose goes out at once, before the flight controllers encode
+                # their sensor messages. (Integrating first put ~0.25 ms of physics between the tick and the
+                # pose.) Commands that arrive during a period act from the next tick on: causal, as a flight
+                # controller's motor update, where integrating up to the tick afterwards applied them early.
                 if next_tick >= next_mocap:
                     next_mocap += mocap_period
                     for d in self.drones:
@@ -181,9 +181,18 @@ class Emulator:
                         self._publish_truth(d, next_tick)
                 self.lateness_ns.append(now - next_tick)
                 self.ticks += 1
+                self._integrate(dt, sub, now)
                 next_tick += period
             if len(self.lateness_ns) > 200_000:
                 del self.lateness_ns[:100_000]
+
+    def _integrate(self, dt: float, substeps: int, now: int) -> None:
+        """Every body one IMU period further (``substeps`` physics steps of ``dt``) with the commands held now."""
+        for d in self.drones:
+            for _ in range(substeps):
+                report = d.quad.step(dt)
+                if report.touchdown_speed is not None:
+                    self._touchdown(d, report.touchdown_speed, report.crashed, now)
 
     def _touchdown(self, d: _Drone, speed: float, crashed: bool, now: int) -> None:
         if crashed:
