@@ -10,7 +10,7 @@ TORCH := torch==2.13.0
 
 $(VENV)/.bootstrapped: pyproject.toml
 	$(PYTHON) -m venv $(VENV)
-	$(PIP) install --quiet --upgrade pip
+	$(PIP) install --quiet --upgrade pip "setuptools>=77"  # >= 77: the SPDX license field (PEP 639)
 	$(PIP) install --quiet $(TORCH)
 	$(PIP) install --quiet -e '.[dev,train,hil,tournament,view]'
 	touch $@
