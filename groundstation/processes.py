@@ -32,6 +32,17 @@ def _child_setup() -> None:  # runs in the child between fork and exec
         _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
 
 
+def die_with_parent(parent_pid: int) -> None:
+    """In a worker process (a pool's initializer): SIGTERM from the kernel when the process that started it dies,
+    and exit now if it is already gone (re-parented before this ran). A tournament or a training run killed
+    with SIGKILL used to leave its pool's workers running. Linux only; elsewhere a no-op."""
+    if _PRCTL is None:
+        return
+    _PRCTL(_PR_SET_PDEATHSIG, int(signal.SIGTERM))
+    if os.getppid() != parent_pid:
+        os._exit(1)
+
+
 def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
     """``n`` distinct ports that are free on 127.0.0.1 now (TCP or UDP, all held open while choosing)."""
     socks = []

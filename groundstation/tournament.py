@@ -177,7 +177,10 @@ class ResultsFile:
 
 
 # ----------------------------------------------------------------------------- backends
-def _worker_init() -> None:
+def _worker_init(parent_pid: int) -> None:
+    from groundstation.processes import die_with_parent
+
+    die_with_parent(parent_pid)
     for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
         os.environ.setdefault(var, "1")
     import planners  # noqa: F401 - limits BLAS to one thread on import
@@ -195,7 +198,7 @@ def run_local(tasks: list[RaceTask], workers: int, on_result: Callable[[dict], N
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
     with ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"),
-                             initializer=_worker_init) as pool:
+                             initializer=_worker_init, initargs=(os.getpid(),)) as pool:
         futures = [pool.submit(run_task, task, trace, record_dir)
                    for task, trace in zip(tasks, trace_dirs, strict=True)]
         for future in as_completed(futures):

@@ -15,6 +15,7 @@ states its own rollouts visit. The labels are cached (``OUT/warm_start.npz``): a
 
 from __future__ import annotations
 
+import os
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -23,6 +24,7 @@ import numpy as np
 import torch
 
 from groundstation.outputs import atomic_path
+from groundstation.processes import die_with_parent
 from planners.dynamics import ACC, NU, VTHETA
 from planners.plan import Observation, PlanStatus, PlayerState
 
@@ -75,7 +77,7 @@ def equilibrium_labels(track, rules, config, states: np.ndarray, attacker: np.nd
     if workers <= 1:
         parts = [_label_chunk(job) for job in jobs]
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             parts = list(pool.map(_label_chunk, jobs))
     return (np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts]),
             np.concatenate([p[2] for p in parts]))

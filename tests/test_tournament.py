@@ -80,6 +80,55 @@ def test_a_killed_tournament_resumes_to_the_same_results(local_run, tmp_path):
     assert len(lines) == 4 and all(json.loads(line) for line in lines)  # the partial line is gone
 
 
+def _children(pid: int) -> list[int]:
+    """PIDs of the live (not zombie) processes whose parent is ``pid`` (Linux /proc)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                state, ppid = entry.joinpath("stat").read_text().rsplit(")", 1)[1].split()[:2]
+            except (OSError, ValueError):
+                continue
+            if int(ppid) == pid and state != "Z":
+                out.append(int(entry.name))
+    return out
+
+
+def _alive(pid: int) -> bool:
+    try:
+        return Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0] != "Z"
+    except OSError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux's")
+def test_a_tournament_killed_with_sigkill_leaves_no_workers_behind(tmp_path):
+    """Its process pool's workers get SIGTERM from the kernel when it dies (they used to run on, orphaned)."""
+    cmd = [sys.executable, "-m", "groundstation.cli", "tournament", "--players", *PLAYERS, "--tracks", "lemniscate",
+           "--starts", "2", "--seed", "5", "--laps", "1", "--workers", "2", "--quiet", "--out", str(tmp_path)]
+    env = {**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
+    proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 120
+        while time.monotonic() < deadline and proc.poll() is None and len(workers) < 2:
+            workers = [c for c in _children(proc.pid)
+                       if "spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes().decode(errors="replace")]
+            time.sleep(0.05)
+        assert len(workers) == 2 and proc.poll() is None, "the pool's two workers did not start"
+        time.sleep(1.0)  # past their initializer
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline and any(_alive(w) for w in workers):
+        time.sleep(0.05)
+    left = [w for w in workers if _alive(w)]
+    for w in left:  # the test stops what it started, whatever the verdict
+        os.kill(w, signal.SIGKILL)
+    assert not left, f"workers {left} outlived their tournament"
+
+
 def test_the_dask_backend_gives_the_local_results_and_listens_on_loopback_only(local_run, tmp_path):
     pytest.importorskip("distributed")
     import psutil
