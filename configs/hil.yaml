@@ -42,3 +42,5 @@ groundstation:
                                  # the race ends (the referee would judge a stale, extrapolated state). Zenoh's
                                  # lease alone takes 10 s; 0.3 s ended a race here at load 5 (the groundstation
                                  # process starved behind the planners at nice -10)
+  max_clock_gap_s: 0.1           # a drone's state stamps further than this from this machine's clock at receipt
+                                 # (best case): the race does not start (stamps are per-machine monotonic clocks)

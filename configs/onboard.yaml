@@ -52,6 +52,8 @@ safety:
   land_speed_mps: 0.4                # descent speed
   landed_confirm_s: 0.3              # on the ground this long -> disarm
   reference_max_age_s: 0.5           # a reference that starts further in the past is rejected
+  reference_max_lead_s: 0.1          # ... or further in the future: planners start a reference at the drone's
+                                     # own state stamp, so only a sender on another clock gets there
   idle_command: 0.08                 # armed on the ground: rotor command (fraction of omega_max)
   fc_link_timeout_s: 0.15            # nothing from the flight controller this long (75 IMU periods) while airborne -> land (the emulator on a loaded 2-core machine stalls up to ~50 ms)
   fc_link_lost_land_speed_mps: 0.2  # the descent then (thrust and rates through the FC's rate loop, velocity from mocap alone)

@@ -24,6 +24,8 @@ class DroneLink:
         self._cond = threading.Condition(self._lock)
         self.state: dict[str, P.StateEstimate | None] = dict.fromkeys(self.drones)
         self.heard_ns: dict[str, int | None] = dict.fromkeys(self.drones)   # this computer's clock at receipt
+        # min over states of (receipt here - the drone's stamp): the drone's clock offset plus the least transport
+        self.clock_gap_ns: dict[str, int | None] = dict.fromkeys(self.drones)
         self.truth: dict[str, P.SimTruth | None] = dict.fromkeys(self.drones)
         self.truth_log: dict[str, list[P.SimTruth]] = defaultdict(list)
         self.events: dict[str, list[P.SimEvent]] = defaultdict(list)
@@ -50,8 +52,11 @@ class DroneLink:
                 return
             with self._cond:
                 if kind == "state":
+                    now = time.monotonic_ns()
                     self.state[drone] = msg
-                    self.heard_ns[drone] = time.monotonic_ns()
+                    self.heard_ns[drone] = now
+                    gap = self.clock_gap_ns[drone]
+                    self.clock_gap_ns[drone] = now - msg.stamp_ns if gap is None else min(gap, now - msg.stamp_ns)
                 elif kind == "truth":
                     self.truth[drone] = msg
                     if self.record_truth:
@@ -91,6 +96,26 @@ class DroneLink:
         drones = drones or self.drones
         self.wait_for(lambda: all(self.state[d] is not None and predicate(self.state[d]) for d in drones),
                       timeout, what)
+
+    def check_clocks(self, max_gap_s: float) -> None:
+        """Raise ``RuntimeError`` if a drone's state stamps are further than ``max_gap_s`` from this computer's
+        clock at their receipt (best case over every state so far).
+
+        Every message carries its sender's ``time.monotonic_ns()``; planners extrapolate one drone's state to
+        another's stamp and the referee and the drones compare stamps across nodes, which is only valid while
+        every node reads the same clock (one machine, as in ``--world hil``). Until the stack synchronises
+        clocks, a race whose drones read other clocks must not start."""
+        with self._lock:
+            gaps = dict(self.clock_gap_ns)
+        off = {d: g * 1e-9 for d, g in gaps.items() if g is not None and abs(g * 1e-9) > max_gap_s}
+        if off:
+            listed = ", ".join(f"{d} {g:+.3f} s" for d, g in off.items())
+            raise RuntimeError(
+                f"clock mismatch: the state stamps of {listed} differ from this computer's clock at receipt by more "
+                f"than {max_gap_s} s (configs/hil.yaml: groundstation.max_clock_gap_s). Every node stamps with its "
+                "own monotonic clock, which agree only on one machine; the stack does not synchronise clocks yet, "
+                "so it races only drones whose onboard process runs on the groundstation's machine (--world hil, "
+                "or a live setup on one computer)")
 
     # ------------------------------------------------------------------------------------------ commands
     def send(self, drone: str, kind: P.CommandKind, target=(0.0, 0.0, 0.0), yaw: float = 0.0,

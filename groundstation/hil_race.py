@@ -65,11 +65,12 @@ class HilRaceSettings:
     process_stop_timeout_s: float
     planner_nice: int
     state_timeout_s: float
+    max_clock_gap_s: float
 
     def __post_init__(self):
         for name in ("takeoff_height_m", "goto_speed_mps", "start_tolerance_m", "start_speed_mps",
                      "land_timeout_s", "startup_timeout_s", "stage_timeout_s", "process_stop_timeout_s",
-                     "state_timeout_s"):
+                     "state_timeout_s", "max_clock_gap_s"):
             require(getattr(self, name) > 0, name, "must be positive")
         require(-20 <= self.planner_nice <= 19, "planner_nice", "must be in -20..19")
 
@@ -149,6 +150,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             link.wait_alive(drones, settings.startup_timeout_s)
             link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), settings.startup_timeout_s,
                              "fresh estimates from every drone")
+            link.check_clocks(settings.max_clock_gap_s)  # before anything arms
             timings["startup_s"] = round(time.monotonic() - wall0, 3)
             _to_start(link, drones, starts, settings, group)
             timings["to_start_s"] = round(time.monotonic() - wall0 - timings["startup_s"], 3)

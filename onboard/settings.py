@@ -138,6 +138,7 @@ class SafetySettings:
     land_speed_mps: float
     landed_confirm_s: float
     reference_max_age_s: float
+    reference_max_lead_s: float
     idle_command: float
     fc_link_timeout_s: float
     fc_link_lost_land_speed_mps: float
@@ -152,6 +153,7 @@ class SafetySettings:
                 "is a crash)")
         require(self.landed_confirm_s >= 0, "landed_confirm_s", "must be >= 0")
         require(self.reference_max_age_s > 0, "reference_max_age_s", "must be positive")
+        require(self.reference_max_lead_s > 0, "reference_max_lead_s", "must be positive")
         require(0 <= self.idle_command < 0.5, "idle_command", "must be in [0, 0.5)")
         require(self.fc_link_timeout_s > 0, "fc_link_timeout_s", "must be positive")
         require(0 < self.fc_link_lost_land_speed_mps < 1.0, "fc_link_lost_land_speed_mps", "must be in (0, 1) m/s")

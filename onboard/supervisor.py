@@ -162,7 +162,7 @@ class Supervisor:
         """A planner's trajectory; accepted while hovering or tracking with no safety latch set."""
         ok = (self.mode in (FlightMode.HOVER, FlightMode.TRACKING) and not self.flags & LATCHED
               and not self.on_ground and ref.t_end_ns > now
-              and (now - ref.t0_ns) * 1e-9 <= self.s.reference_max_age_s)
+              and -self.s.reference_max_lead_s <= (now - ref.t0_ns) * 1e-9 <= self.s.reference_max_age_s)
         if not ok:
             self.references_refused += 1
             return False

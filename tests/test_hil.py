@@ -94,6 +94,36 @@ def _land_softly(link: DroneLink, drone: str) -> None:
     assert not _events(link, drone, P.SimEventKind.CRASH)
 
 
+def test_the_groundstation_refuses_drones_on_another_clock():
+    """Real Zenoh on loopback: a drone whose state stamps are 5 s off this machine's clock (another computer's
+    monotonic clock) fails the clock check, naming it; one on this clock passes."""
+    mesh = Mesh()
+    gs_listen, gs_connect = mesh.next()
+    d_listen, d_connect = mesh.next()
+    gs = P.open_session(gs_listen, gs_connect)
+    drone = P.open_session(d_listen, d_connect)
+    link = DroneLink(gs, ["d0", "d1"])
+    try:
+        pubs = {d: P.fast_publisher(drone, P.state_key(d)) for d in ("d0", "d1")}
+        z = np.zeros(3)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(g is None for g in link.clock_gap_ns.values()):
+            for d, skew in (("d0", 0), ("d1", 5_000_000_000)):
+                state = P.StateEstimate(time.monotonic_ns() + skew, z, z, z, np.array([1.0, 0, 0, 0]), z, 0.01,
+                                        P.FlightMode.HOVER, P.StateFlag.ESTIMATE_FRESH)
+                pubs[d].put(state.encode())
+            time.sleep(0.01)
+        with pytest.raises(RuntimeError, match=r"clock mismatch: .*d1 -(4\.99|5\.00)\d s") as err:
+            link.check_clocks(0.1)
+        assert "d0" not in str(err.value).split("differ")[0]
+        link.clock_gap_ns["d1"] = link.clock_gap_ns["d0"]
+        link.check_clocks(0.1)
+    finally:
+        link.close()
+        drone.close()
+        gs.close()
+
+
 def test_hover_holds_within_5_cm(tmp_path):
     with hil(tmp_path) as (link, _, _):
         _take_off(link, "d0", 1.0)

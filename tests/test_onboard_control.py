@@ -139,6 +139,22 @@ def test_geofence_breach_hovers_inside_then_lands():
     assert loop.sup.mode is FlightMode.OFF and loop.touchdowns and loop.touchdowns[-1] < 1.0
 
 
+def test_a_reference_on_another_clock_is_refused():
+    """Planners start a reference at the drone's own state stamp; one that starts well in the future (or in the
+    past) comes from a sender on another clock and is refused and counted, the drone keeps hovering."""
+    loop = _hovering(height=1.0)
+    n = 11
+    p = np.tile([0.5, 0.0, 1.0], (n, 1))
+    z = np.zeros((n, 3))
+    refused = loop.sup.references_refused
+    lead = round(2 * CFG.safety.reference_max_lead_s * 1e9)
+    assert not loop.sup.on_reference(Reference(loop.t_ns + lead, 0.1, p, z, z, z[1:]), loop.t_ns)
+    age = round(2 * CFG.safety.reference_max_age_s * 1e9)
+    assert not loop.sup.on_reference(Reference(loop.t_ns - age, 0.1, p, z, z, z[1:]), loop.t_ns)
+    assert loop.sup.references_refused == refused + 2 and loop.sup.mode is FlightMode.HOVER
+    assert loop.sup.on_reference(Reference(loop.t_ns + lead // 4, 0.1, p, z, z, z[1:]), loop.t_ns)  # within
+
+
 def test_kill_stops_the_motors_at_once():
     loop = _hovering()
     assert loop.command(CommandKind.KILL) == [Action.KILL]
