@@ -29,6 +29,9 @@ estimator:
   accel_filter_hz: 15.0              # low-pass of the published acceleration
   no_imu_accel_std_mps2: 3.0        # without IMU samples (FC link lost): the unknown acceleration, per sample at the nominal rate
   no_imu_rate_std_radps: 1.0        # and the unknown body rate
+  max_pose_lead_s: 0.005            # a pose stamped further than this after its arrival is rejected: a mocap on
+                                    # another clock (a future stamp would keep the estimate "fresh" forever and
+                                    # move the filter's time past every IMU sample)
 controller:
   kp: [10.0, 10.0, 12.0]             # position gain, 1/s^2
   kv: [5.5, 5.5, 6.0]                # velocity gain, 1/s

@@ -162,7 +162,8 @@ class Estimator:
         self.last_pose_ns: int | None = None        # capture time of the last fused pose
         self.rejections_in_row = 0
         self.diverged = False
-        self.counts = {"imu": 0, "poses": 0, "fused": 0, "fused_late": 0, "gated": 0, "too_old": 0, "no_imu": 0}
+        self.counts = {"imu": 0, "poses": 0, "fused": 0, "fused_late": 0, "gated": 0, "too_old": 0, "no_imu": 0,
+                       "future": 0}
         self._acc_world = np.zeros(3)
         self.acc_filtered = np.zeros(3)
 
@@ -190,9 +191,13 @@ class Estimator:
         self.acc_filtered += alpha * (a_world - self.acc_filtered)
         self._check_health()
 
-    def add_pose(self, pose: MocapPose) -> bool:
-        """Fuse a mocap pose at its capture time; False if it was rejected (gate, too old)."""
+    def add_pose(self, pose: MocapPose, arrival_ns: int | None = None) -> bool:
+        """Fuse a mocap pose at its capture time; False if it was rejected (gate, too old, or — given its
+        ``arrival_ns`` on this clock — stamped more than ``max_pose_lead_s`` after it arrived)."""
         self.counts["poses"] += 1
+        if arrival_ns is not None and (pose.stamp_ns - arrival_ns) * 1e-9 > self.s.max_pose_lead_s:
+            self.counts["future"] += 1
+            return False
         if not self.initialized:
             self._initialise(pose)
             return True

@@ -153,7 +153,7 @@ class OnboardNode:
                 self._execute(actions, msg)
             elif kind == "pose":
                 self.pose_wake_ns.append(now - arrival)
-                if self.est.add_pose(msg):
+                if self.est.add_pose(msg, arrival):
                     poses.append((msg, arrival))
             else:
                 self.reference_latency_ns.append(arrival - msg.stamp_ns)

@@ -90,8 +90,10 @@ class EstimatorSettings:
     accel_filter_hz: float
     no_imu_accel_std_mps2: float
     no_imu_rate_std_radps: float
+    max_pose_lead_s: float
 
     def __post_init__(self):
+        require(self.max_pose_lead_s >= 0, "max_pose_lead_s", "must be >= 0")
         for name in ("no_imu_accel_std_mps2", "no_imu_rate_std_radps", "accel_noise_std_mps2",
                      "gyro_noise_std_radps", "mocap_position_std_m", "mocap_attitude_std",
                      "history_s", "pose_timeout_s", "arm_freshness_s", "gate_sigma", "max_position_std_m",

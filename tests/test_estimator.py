@@ -134,3 +134,26 @@ def test_stale_after_the_pose_timeout_and_divergence_on_a_jump():
         k += 1
         e2.add_imu(k * 2_000_000, np.array([0, 0, 9.81]), np.zeros(3))
     assert e2.diverged and e2.position_std > 0.05 and k < 5000
+
+
+def test_a_pose_stamped_after_its_arrival_is_rejected():
+    """A mocap on another clock, ahead: fused, such a pose would keep the estimate "fresh" for as long as the
+    clocks differ and move the filter's time past every IMU sample. Rejected and counted; the filter goes on
+    with the IMU, and goes stale when only such poses come."""
+    e = Estimator(CFG.estimator, 500.0, 0.01)
+    q = np.array([1.0, 0, 0, 0])
+    assert e.add_pose(MocapPose(0, np.zeros(3), q), arrival_ns=0)
+    t = 0
+    ahead = 1_000_000_000  # the other clock leads by 1 s
+    for k in range(1, 200):
+        t = k * 2_000_000
+        e.add_imu(t, np.array([0, 0, 9.81]), np.zeros(3))
+        if k % 5 == 0:
+            assert not e.add_pose(MocapPose(t + ahead, np.zeros(3), q), arrival_ns=t)
+    assert e.counts["future"] == 39 and e.counts["fused"] == 0
+    assert e.t_ns == t                                   # the IMU still propagates the filter
+    assert not e.fresh(t)                                # and no fused pose: stale
+    lead = int(0.5 * CFG.estimator.max_pose_lead_s * 1e9)  # within the tolerance: fused as usual
+    t += 2_000_000
+    e.add_imu(t, np.array([0, 0, 9.81]), np.zeros(3))
+    assert e.add_pose(MocapPose(t + lead, np.zeros(3), q), arrival_ns=t) and e.fresh(t + lead)
