@@ -461,10 +461,11 @@ class MPGPlanner:
                     # problem scheduled along the answer, as a warm-started MPC would have it next step: the SQP
                     # again, from its answer (a few Newton steps). From a cold start the warm guess's schedule
                     # alone settled the attacker in worse basins (tests/test_mpg.py's best-response check).
-                    moved, _ = self._block(obs, order, slot, res.us)
                     q_c = block.ctx.weights[:, W_QC]
-                    if np.max(np.abs(moved.ctx.weights[:, W_QC] - q_c)) > s.reschedule_tolerance * np.max(q_c):
-                        block = blocks[slot] = moved
+                    q_c_moved = self.problem.cost.contour_weight(res.xs[1:, THETA])  # _block's schedule of res.us
+                    if np.max(np.abs(q_c_moved - q_c)) > s.reschedule_tolerance * np.max(q_c):
+                        block, _ = self._block(obs, order, slot, res.us)
+                        blocks[slot] = block
                         ctx = StageContext(np.ascontiguousarray(p_opp), block.ctx.weights)
                         again = self._best_response(pb, x0, res.us, ctx, deadline)
                         if again.status.has_new_plan:
