@@ -33,6 +33,7 @@ NX = 16
 _H = np.zeros((7, NX))
 _H[0:3, 0:3] = np.eye(3)
 _H[3:7, 6:10] = np.eye(4)
+_MEASURED = np.array([0, 1, 2, 6, 7, 8, 9])      # the entries of x a pose measures (H's columns)
 
 
 def left_matrix(q: np.ndarray) -> np.ndarray:
@@ -89,25 +90,29 @@ def _step(x: np.ndarray, acc: np.ndarray, gyro: np.ndarray, dt: float, jacobian:
     # d(R u)/dq, homogeneous form: d/dw = 2 (w u + v x u); d/dv = 2 ((v.u) I + v u^T - u v^T - w [u]x)
     cx, cy, cz = qy * uz - qz * uy, qz * ux - qx * uz, qx * uy - qy * ux
     vu = qx * ux + qy * uy + qz * uz
-    dq = 2.0 * np.array([
-        [w * ux + cx, vu + qx * ux - ux * qx, qx * uy - ux * qy + w * uz, qx * uz - ux * qz - w * uy],
-        [w * uy + cy, qy * ux - uy * qx - w * uz, vu + qy * uy - uy * qy, qy * uz - uy * qz + w * ux],
-        [w * uz + cz, qz * ux - uz * qx + w * uy, qz * uy - uz * qy - w * ux, vu + qz * uz - uz * qz]])
-    f = _EYE16.copy()
-    r = np.array([[r00, r01, r02], [r10, r11, r12], [r20, r21, r22]])
-    f[0, 3] = f[1, 4] = f[2, 5] = dt
-    f[0:3, 6:10] = hdt2 * dq
-    f[3:6, 6:10] = dt * dq
-    f[0:3, 10:13] = -hdt2 * r
-    f[3:6, 10:13] = -dt * r
-    f[6:10, 6:10] = [[da, -db, -dc, -dd], [db, da, dd, -dc], [dc, -dd, da, db], [dd, dc, -db, da]]
+    dq = (2 * (w * ux + cx), 2 * vu, 2 * (qx * uy - ux * qy + w * uz), 2 * (qx * uz - ux * qz - w * uy),
+          2 * (w * uy + cy), 2 * (qy * ux - uy * qx - w * uz), 2 * vu, 2 * (qy * uz - uy * qz + w * ux),
+          2 * (w * uz + cz), 2 * (qz * ux - uz * qx + w * uy), 2 * (qz * uy - uz * qy - w * ux), 2 * vu)
+    r = (r00, r01, r02, r10, r11, r12, r20, r21, r22)
     h = -0.5 * dt
-    f[6:10, 13:16] = [[-qx * h, -qy * h, -qz * h], [w * h, -qz * h, qy * h], [qz * h, w * h, -qx * h],
-                      [-qy * h, qx * h, w * h]]
+    # every entry of F that is not the identity's, in _F_INDEX's order, written in one scatter: ~3x faster
+    # than a dozen block assignments at this size
+    values = [dt, dt, dt, *[hdt2 * d for d in dq], *[dt * d for d in dq], *[-hdt2 * e for e in r],
+              *[-dt * e for e in r], da, -db, -dc, -dd, db, da, dd, -dc, dc, -dd, da, db, dd, dc, -db, da,
+              -qx * h, -qy * h, -qz * h, w * h, -qz * h, qy * h, qz * h, w * h, -qx * h, -qy * h, qx * h, w * h]
+    f = _EYE16.copy()
+    f.flat[_F_INDEX] = values
     return out, f
 
 
+# the flat positions of F's non-identity entries, in the order _step lists them
+_F_INDEX = np.array([3, 16 + 4, 32 + 5, *(16 * i + j for rows, cols in (
+    (range(0, 3), range(6, 10)), (range(3, 6), range(6, 10)), (range(0, 3), range(10, 13)),
+    (range(3, 6), range(10, 13)), (range(6, 10), range(6, 10)), (range(6, 10), range(13, 16)))
+    for i in rows for j in cols)])
 _EYE16 = np.eye(16)
+_EYE4 = np.eye(4)
+_DIAG = np.arange(NX) * (NX + 1)      # flat positions of a 16 x 16 matrix's diagonal
 
 
 def propagate(x: np.ndarray, acc: np.ndarray, gyro: np.ndarray, dt: float) -> np.ndarray:
@@ -134,6 +139,15 @@ def process_jacobian_reference(x: np.ndarray, acc: np.ndarray, gyro: np.ndarray,
     f[6:10, 6:10] = right_matrix(quat_exp((gyro - bg) * dt))
     f[6:10, 13:16] = -0.5 * dt * left_matrix(q)[:, 1:4]
     return f
+
+
+def _measurement_jacobian(_x: np.ndarray) -> np.ndarray:
+    return _H
+
+
+def _measure(x: np.ndarray) -> np.ndarray:
+    """A pose measures position and attitude: h(x) = (p, q)."""
+    return x[_MEASURED]
 
 
 class _Ekf(ExtendedKalmanFilter):
@@ -274,40 +288,40 @@ class Estimator:
             return
         s, x = self.s, self.ekf.x
         x_new, self.ekf.F = _step(x, acc, gyro, dt, True)
-        w, qx, qy, qz = x[6:10].tolist()
-        ql = np.array([[-qx, -qy, -qz], [w, -qz, qy], [qz, w, -qx], [-qy, qx, w]])
-        q = np.zeros((NX, NX))
-        diag = q.reshape(-1)[:: NX + 1]          # a view of the diagonal (cheaper than np.eye blocks)
         # The configured noise stds are per sample at the nominal rate: variances scale with dt / nominal dt.
         scale = dt / self.nominal_dt
         va = (s.no_imu_accel_std_mps2 if blind else s.accel_noise_std_mps2)**2 * scale
         vg = (s.no_imu_rate_std_radps if blind else s.gyro_noise_std_radps)**2 * scale
-        diag[0:3] = 0.25 * va * dt**4
-        diag[3:6] = va * dt * dt
-        q[6:10, 6:10] = (0.25 * dt * dt * vg) * (ql @ ql.T)
-        diag[10:13] = s.accel_bias_walk_mps2_sqrts**2 * dt
-        diag[13:16] = s.gyro_bias_walk_radps_sqrts**2 * dt
+        vp, vv = 0.25 * va * dt**4, va * dt * dt
+        wa, wg = s.accel_bias_walk_mps2_sqrts**2 * dt, s.gyro_bias_walk_radps_sqrts**2 * dt
+        q = np.zeros((NX, NX))
+        q.flat[_DIAG] = (vp, vp, vp, vv, vv, vv, 0.0, 0.0, 0.0, 0.0, wa, wa, wa, wg, wg, wg)
+        # attitude: the rate noise through dq/dw = 1/2 dt [q]_L[:, 1:]; [q]_L [q]_L^T = |q|^2 I, so
+        # [q]_L[:, 1:] [q]_L[:, 1:]^T = |q|^2 I - q q^T
+        qv = x[6:10]
+        q[6:10, 6:10] = (0.25 * dt * dt * vg) * (float(qv @ qv) * _EYE4 - np.outer(qv, qv))
         self.ekf.Q = q
         self.ekf.predict(u=x_new)
 
     def _update(self, pose: MocapPose) -> bool:
-        x = self.ekf.x
-        qm = pose.q if float(pose.q @ x[6:10]) >= 0 else -pose.q
-        z = np.r_[pose.p, qm]
-        y = z - _H @ x
-        s = _H @ self.ekf.P @ _H.T + self.ekf.R
+        ekf = self.ekf
+        qm = pose.q if float(pose.q @ ekf.x[6:10]) >= 0 else -pose.q
+        prior_x, prior_p = ekf.x, ekf.P           # filterpy's update assigns new arrays: these stay the prior
         try:
-            nis = float(y @ np.linalg.solve(s, y))
+            ekf.update(np.concatenate((pose.p, qm)), _measurement_jacobian, _measure)
+            # the innovation gate, from the innovation and its inverse covariance filterpy just computed
+            # (checking after the update and restoring the prior on a rejection costs less than computing S twice)
+            nis = float(ekf.y @ ekf.SI @ ekf.y)
         except np.linalg.LinAlgError:
             nis = math.inf
         if not nis <= self.s.gate_sigma**2:
+            ekf.x, ekf.P = prior_x, prior_p
             self.counts["gated"] += 1
             self.rejections_in_row += 1
             self._check_health()
             return False
-        self.ekf.update(z, lambda _x: _H, lambda xx: _H @ xx)
-        qn = self.ekf.x[6:10]
-        self.ekf.x[6:10] = qn / np.linalg.norm(qn)
+        qn = ekf.x[6:10]
+        ekf.x[6:10] = qn / math.sqrt(float(qn @ qn))
         self.rejections_in_row = 0
         self.counts["fused"] += 1
         self.last_pose_ns = max(self.last_pose_ns or pose.stamp_ns, pose.stamp_ns)

@@ -38,6 +38,56 @@ def test_process_jacobian_matches_finite_differences():
         np.testing.assert_allclose(f @ tangent, fd @ tangent, atol=2e-6)
 
 
+def test_one_predict_and_update_match_the_textbook_ekf():
+    """The filter's IMU step and pose update against the EKF equations written out here: P' = F P F^T + Q
+    with the attitude noise 1/4 dt^2 var [q]_L[:, 1:] [q]_L[:, 1:]^T, and the Kalman update of (p, q); a pose
+    beyond the gate changes nothing."""
+    rng = np.random.default_rng(3)
+    s = CFG.estimator
+    est = Estimator(s, 500.0, 0.01)
+    t0 = 10**12
+    est.add_pose(MocapPose(t0, np.array([0.1, -0.2, 1.0]), np.array([1.0, 0.0, 0.0, 0.0])), t0)
+    for k in range(1, 40):        # a covariance with correlations
+        est.add_imu(t0 + k * 2_000_000, np.array([0.3, -0.1, 9.9]) + rng.normal(size=3) * 0.1, rng.normal(size=3) * 0.2)
+    x, p = est.ekf.x.copy(), est.ekf.P.copy()
+    acc, gyro, dt = np.array([0.5, 0.2, 9.5]), np.array([0.3, -0.4, 0.2]), 0.002
+    est.add_imu(t0 + 40 * 2_000_000, acc, gyro)
+    f = process_jacobian(x, acc, gyro, dt)
+    w, qx, qy, qz = x[6:10]
+    ql = np.array([[-qx, -qy, -qz], [w, -qz, qy], [qz, w, -qx], [-qy, qx, w]])
+    q = np.zeros((16, 16))
+    q[0:3, 0:3] = np.eye(3) * 0.25 * s.accel_noise_std_mps2**2 * dt**4
+    q[3:6, 3:6] = np.eye(3) * s.accel_noise_std_mps2**2 * dt**2
+    q[6:10, 6:10] = 0.25 * dt**2 * s.gyro_noise_std_radps**2 * ql @ ql.T
+    q[10:13, 10:13] = np.eye(3) * s.accel_bias_walk_mps2_sqrts**2 * dt
+    q[13:16, 13:16] = np.eye(3) * s.gyro_bias_walk_radps_sqrts**2 * dt
+    p_pred = f @ p @ f.T + q
+    np.testing.assert_allclose(est.ekf.x, propagate(x, acc, gyro, dt), atol=1e-14)
+    np.testing.assert_allclose(est.ekf.P, p_pred, rtol=1e-10, atol=1e-18)
+
+    x, p = est.ekf.x.copy(), est.ekf.P.copy()
+    h = np.zeros((7, 16))
+    h[0:3, 0:3] = np.eye(3)
+    h[3:7, 6:10] = np.eye(4)
+    r = np.diag([s.mocap_position_std_m**2] * 3 + [s.mocap_attitude_std**2] * 4)
+    z = x[[0, 1, 2, 6, 7, 8, 9]] + np.array([0.003, -0.002, 0.001, 0.0, 0.002, -0.001, 0.001])
+    z[3:7] /= np.linalg.norm(z[3:7])
+    t1 = t0 + 40 * 2_000_000
+    assert est.add_pose(MocapPose(t1, z[0:3], z[3:7]), t1)
+    k = p @ h.T @ np.linalg.inv(h @ p @ h.T + r)
+    x_upd = x + k @ (z - h @ x)
+    x_upd[6:10] /= np.linalg.norm(x_upd[6:10])
+    ikh = np.eye(16) - k @ h
+    np.testing.assert_allclose(est.ekf.x, x_upd, atol=1e-12)
+    np.testing.assert_allclose(est.ekf.P, ikh @ p @ ikh.T + k @ r @ k.T, rtol=1e-9, atol=1e-18)
+
+    x, p = est.ekf.x.copy(), est.ekf.P.copy()
+    assert not est.add_pose(MocapPose(t1, z[0:3] + np.array([0.5, 0.0, 0.0]), z[3:7]), t1)    # far beyond the gate
+    np.testing.assert_array_equal(est.ekf.x, x)
+    np.testing.assert_array_equal(est.ekf.P, p)
+    assert est.counts["gated"] == 1
+
+
 def _raw(x, acc, gyro, dt):
     """The process model without the quaternion renormalisation (what the Jacobian linearises)."""
     out = propagate(x, acc, gyro, dt)
