@@ -62,6 +62,7 @@ def result_dict(outcome: RaceOutcome) -> dict:
         "attacker0": outcome.attacker0,
         "wall_time_s": round(outcome.wall_time_s, 3),
         "real_time_factor": round(outcome.real_time_factor, 3),
+        "machine_load_1min": outcome.machine_load_1min,
         "players": [
             {
                 "planner": log.planner,

@@ -8,6 +8,7 @@ in wall time and in thread CPU time (the latter drives the ``async`` mode).
 
 from __future__ import annotations
 
+import os
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -100,6 +101,9 @@ class RaceOutcome:
     players: list[PlayerLog]
     wall_time_s: float
     attacker0: int
+    # the machine's 1-minute load average as the race ended: async mode charges the planners' measured compute,
+    # so its results move with the load (the same model and code won 57 % at load ~6 and 82-90 % at ~2)
+    machine_load_1min: float = field(default_factory=lambda: round(os.getloadavg()[0], 2))
 
     @property
     def real_time_factor(self) -> float:

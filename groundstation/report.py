@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import defaultdict
 from pathlib import Path
 
+import numpy as np
 import yaml
 
 from groundstation.stats import WinRate
@@ -106,7 +107,13 @@ def write_report(folder: Path | str, claims_file: Path | str | None = None, titl
     for (planner, mode), counts in sorted(solve_time_histograms(rows).items()):
         p = [histogram_percentile(counts, q) for q in (50, 90, 99)]
         lines.append(f"| {planner} | {mode} | {int(counts.sum())} | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.2f} |")
-    lines += ["", "(Percentiles from log-spaced histograms, 10 bins per decade: within ~12 %.)", "", "## Plots", ""]
+    lines += ["", "(Percentiles from log-spaced histograms, 10 bins per decade: within ~12 %.)"]
+    loads = [r["machine_load_1min"] for r in rows if r.get("machine_load_1min") is not None]
+    if loads:
+        p10, p50, p90 = np.percentile(loads, [10, 50, 90])
+        lines.append(f"Machine load (1-minute average as each race ended) p10 / p50 / p90: {p10:.1f} / {p50:.1f} / "
+                     f"{p90:.1f} (async results move with it).")
+    lines += ["", "## Plots", ""]
     lines += [f"![{p.stem}]({p.name})" for p in plots]
     lines.append("")
     out = folder / "report.md"

@@ -284,7 +284,8 @@ def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, 
 # ----------------------------------------------------------------------------- summaries
 def pair_records(rows: Iterable[dict], by: tuple[str, ...] = ()) -> dict[tuple, dict]:
     """Per (planner A, planner B, *by fields of the task): A's :class:`WinRate`, win reasons per winner,
-    overtakes per race and the planners' solve-time percentiles over all their plans' p50 values."""
+    overtakes per race, the planners' solve-time percentiles over all their plans' p50 values and the median of
+    the races' machine load (None for races recorded before it was)."""
     groups: dict[tuple, list[dict]] = defaultdict(list)
     for row in rows:
         task = row["task"]
@@ -305,9 +306,11 @@ def pair_records(rows: Iterable[dict], by: tuple[str, ...] = ()) -> dict[tuple, 
             solve[name] = {"median_of_race_p50_ms": round(float(np.median(p50)), 3),
                            "median_of_race_p99_ms": round(float(np.median(p99)), 3),
                            "failures": int(sum(r["players"][i]["failures"] for r in group))}
+        loads = [r["machine_load_1min"] for r in group if r.get("machine_load_1min") is not None]
         out[key] = {"record": WinRate(wins, losses, draws), "reasons": {k: dict(v) for k, v in reasons.items()},
                     "overtakes_per_race": round(float(np.mean([r["overtakes"] for r in group])), 3),
-                    "solve_time": solve}
+                    "solve_time": solve,
+                    "median_load_1min": round(float(np.median(loads)), 2) if loads else None}
     return out
 
 
@@ -317,7 +320,8 @@ def summary_table(rows: list[dict], by: tuple[str, ...] = ()) -> str:
     wb = max([1] + [len(k[1]) for k in records])
     wby = [max([len(f)] + [len(str(k[2 + j])) for k in records]) for j, f in enumerate(by)]
     head = f"{'A':>{wa}} {'B':>{wb}} " + "".join(f"{f:>{w}} " for f, w in zip(by, wby, strict=True))
-    head += f"{'races':>5} {'A wins':>6} {'rate':>5} {'95% CI':>14} {'p (50%)':>8} {'overtakes':>9}  A / B solve p50 ms"
+    head += (f"{'races':>5} {'A wins':>6} {'rate':>5} {'95% CI':>14} {'p (50%)':>8} {'overtakes':>9}"
+             "  A / B solve p50 ms  load")
     lines = [head, "-" * len(head)]
     for key, rec in records.items():
         r: WinRate = rec["record"]
@@ -327,7 +331,8 @@ def summary_table(rows: list[dict], by: tuple[str, ...] = ()) -> str:
                      + "".join(f"{v!s:>{w}} " for v, w in zip(key[2:], wby, strict=True))
                      + f"{r.n:>5} {r.wins:>6} {r.rate:>5.2f} [{lo:4.2f}, {hi:4.2f}] {r.p_value:>9.3g} "
                      f"{rec['overtakes_per_race']:>9.2f}  {sa['median_of_race_p50_ms']:.2f} / "
-                     f"{sb['median_of_race_p50_ms']:.2f}")
+                     f"{sb['median_of_race_p50_ms']:.2f}"
+                     + (f"  {rec['median_load_1min']:.1f}" if rec["median_load_1min"] is not None else "  -"))
     return "\n".join(lines)
 
 
@@ -336,5 +341,6 @@ def summary_dict(rows: list[dict], by: tuple[str, ...] = ()) -> list[dict]:
     for key, rec in pair_records(rows, by).items():
         out.append({"a": key[0], "b": key[1], **dict(zip(by, key[2:], strict=True)),
                     **rec["record"].to_dict(), "reasons": rec["reasons"],
-                    "overtakes_per_race": rec["overtakes_per_race"], "solve_time": rec["solve_time"]})
+                    "overtakes_per_race": rec["overtakes_per_race"], "solve_time": rec["solve_time"],
+                    "median_load_1min": rec["median_load_1min"]})
     return out

@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from groundstation.stats import WinRate, binomial_p_value, wilson_interval
@@ -21,10 +22,11 @@ from groundstation.tournament import (
     pair_records,
     plan_tournament,
     run_tournament,
+    summary_dict,
 )
 
 PLAYERS = ("mpc_cvel", "mpc_sopt")
-TIMING = ("wall_time_s", "real_time_factor", "players")  # measured, not simulated: differ run to run
+TIMING = ("wall_time_s", "real_time_factor", "players", "machine_load_1min")  # measured: differ run to run
 
 
 def _tasks():
@@ -188,6 +190,10 @@ def test_pair_records_count_wins_reasons_and_overtakes():
 
     rows = [row(0, "lead_time", 2), row(0, "opponent_collision", 4), row(1, "lead_time", 0), row(None, "draw", 1)]
     rec = pair_records(rows)[("a", "b")]
+    assert rec["median_load_1min"] is None                  # rows recorded before the field
+    for r, load in zip(rows, (0.5, 2.0, 3.0, 7.5), strict=True):
+        r["machine_load_1min"] = load
+    assert pair_records(rows)[("a", "b")]["median_load_1min"] == pytest.approx(2.5)
     assert (rec["record"].wins, rec["record"].losses, rec["record"].draws) == (2, 1, 1)
     assert rec["reasons"] == {"a": {"lead_time": 1, "opponent_collision": 1}, "b": {"lead_time": 1}}
     assert rec["overtakes_per_race"] == pytest.approx(7 / 4)
@@ -198,6 +204,13 @@ def test_results_file_appends_whole_lines(tmp_path):
     results.append({"key": "a", "x": 1})
     results.append({"key": "b", "x": 2})
     assert set(load_results(tmp_path)) == {"a", "b"}
+
+
+def test_every_race_records_the_machine_load(local_run):
+    _, rows = local_run
+    assert rows and all(isinstance(r["machine_load_1min"], float) and r["machine_load_1min"] >= 0 for r in rows)
+    assert summary_dict(rows)[0]["median_load_1min"] == pytest.approx(
+        float(np.median([r["machine_load_1min"] for r in rows])), abs=0.006)
 
 
 def test_the_report_has_its_tables_and_plots(local_run, tmp_path):
@@ -215,6 +228,8 @@ def test_the_report_has_its_tables_and_plots(local_run, tmp_path):
     wins = sum(1 for r in rows if r["winner"] == 0)
     assert f"({wins}/4," in report and "| mpc_cvel | mpc_sopt | sync | high | all | 4 |" in report
     assert "X1: sopt beats cvel" in report
+    median_load = float(np.median([r["machine_load_1min"] for r in rows]))
+    assert "p10 / p50 / p90: " in report and f" / {median_load:.1f} / " in report
     for name in ("win_rates.png", "solve_times.png"):
         assert (copy / name).stat().st_size > 10_000 and f"]({name})" in report
     assert list(copy.glob("overlay_lemniscate_*.png"))  # start 0 keeps its trajectories
