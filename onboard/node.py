@@ -9,8 +9,9 @@ published at ``state_rate_hz`` with the mode and flags; a liveliness token ``rac
 process is up.
 
 Measured (``metrics()``, written as JSON on exit with ``--metrics``): the control period and its jitter, the
-compute time per step, mocap-to-command latency (from the pose's capture stamp and from its arrival), the
-reference latency (publication stamp to arrival) and the kill-to-command time.
+compute time per step, mocap-to-command latency (from the pose's capture stamp and from its arrival) and its
+parts (capture stamp to the Zenoh callback, callback to the loop, the EKF's pose fusion), the reference
+latency (publication stamp to arrival) and the kill-to-command time.
 """
 
 from __future__ import annotations
@@ -75,6 +76,8 @@ class OnboardNode:
         self.compute_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.pose_age_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.pose_arrival_ns: deque = deque(maxlen=_MAX_SAMPLES)
+        self.pose_transport_ns: deque = deque(maxlen=_MAX_SAMPLES)    # capture stamp -> Zenoh callback
+        self.pose_fusion_ns: deque = deque(maxlen=_MAX_SAMPLES)       # the EKF's add_pose
         self.reference_latency_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.kill_latency_ns: list[int] = []
         self.pose_wake_ns: deque = deque(maxlen=_MAX_SAMPLES)
@@ -131,6 +134,7 @@ class OnboardNode:
                     for pose, arrival in poses:
                         self.pose_age_ns.append(sent - pose.stamp_ns)
                         self.pose_arrival_ns.append(sent - arrival)
+                        self.pose_transport_ns.append(arrival - pose.stamp_ns)
             if now >= next_state:
                 next_state = now + state_period
                 self._publish_state(now)
@@ -153,7 +157,10 @@ class OnboardNode:
                 self._execute(actions, msg)
             elif kind == "pose":
                 self.pose_wake_ns.append(now - arrival)
-                if self.est.add_pose(msg, arrival):
+                t0 = time.perf_counter_ns()
+                fused = self.est.add_pose(msg, arrival)
+                self.pose_fusion_ns.append(time.perf_counter_ns() - t0)
+                if fused:
                     poses.append((msg, arrival))
             else:
                 self.reference_latency_ns.append(arrival - msg.stamp_ns)
@@ -252,6 +259,8 @@ class OnboardNode:
             "mocap_to_command_ms": _pct(self.pose_age_ns),
             "mocap_arrival_to_command_ms": _pct(self.pose_arrival_ns),
             "mocap_arrival_to_loop_ms": _pct(self.pose_wake_ns),
+            "mocap_transport_ms": _pct(self.pose_transport_ns),
+            "pose_fusion_ms": _pct(self.pose_fusion_ns),
             "reference_latency_ms": _pct(self.reference_latency_ns),
             "kill_to_command_ms": _pct(self.kill_latency_ns),
             "kill_arrivals_ns": self.kill_arrivals_ns,

@@ -230,6 +230,10 @@ def test_kill_stops_the_motors_within_one_control_period(tmp_path):
         print(f"kill: received -> motors off {reaction * 1e3:.3f} ms; sent -> motors off "
               f"{(off.stamp_ns - t_sent) * 1e-6:.3f} ms")
         assert 0 <= reaction <= CONTROL_PERIOD_S
+        # mocap-to-command's parts: per pose, its transport is part of its whole latency, so every percentile is too
+        whole, part = metrics["mocap_to_command_ms"], metrics["mocap_transport_ms"]
+        assert part["n"] == whole["n"] > 100 and metrics["pose_fusion_ms"]["n"] >= whole["n"]
+        assert all(0 <= part[q] <= whole[q] for q in ("p50", "p90", "p99", "max"))
 
 
 def test_flight_controller_watchdog_cuts_a_silent_companion(tmp_path):

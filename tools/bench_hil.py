@@ -41,7 +41,9 @@ from onboard import protocol as P
 from onboard.node import _pct
 
 ROWS = (("loop period", "period_ms"), ("loop period jitter", "period_jitter_ms"), ("control compute", "compute_ms"),
-        ("mocap-to-command", "mocap_to_command_ms"), ("mocap arrival-to-command", "mocap_arrival_to_command_ms"),
+        ("mocap-to-command", "mocap_to_command_ms"), ("  capture to callback", "mocap_transport_ms"),
+        ("mocap arrival-to-command", "mocap_arrival_to_command_ms"), ("  callback to loop", "mocap_arrival_to_loop_ms"),
+        ("  EKF pose fusion", "pose_fusion_ms"),
         ("reference latency", "reference_latency_ms"), ("mocap-to-idle-process", "mocap_to_bench_process_ms"))
 TARGETS = {"period_jitter_ms": ("p99", 1.0), "mocap_to_command_ms": ("p99", 2.0), "reference_latency_ms": ("p50", 0.3)}
 
