@@ -16,7 +16,7 @@ import numpy as np
 import yaml
 
 from groundstation.stats import WinRate
-from groundstation.tournament import load_results
+from groundstation.tournament import load_results, race_loads
 from groundstation.tournament_plots import histogram_percentile, plot_all, solve_time_histograms
 
 
@@ -108,7 +108,7 @@ def write_report(folder: Path | str, claims_file: Path | str | None = None, titl
         p = [histogram_percentile(counts, q) for q in (50, 90, 99)]
         lines.append(f"| {planner} | {mode} | {int(counts.sum())} | {p[0]:.2f} | {p[1]:.2f} | {p[2]:.2f} |")
     lines += ["", "(Percentiles from log-spaced histograms, 10 bins per decade: within ~12 %.)"]
-    loads = [r["machine_load_1min"] for r in rows if r.get("machine_load_1min") is not None]
+    loads = race_loads(rows)
     if loads:
         p10, p50, p90 = np.percentile(loads, [10, 50, 90])
         lines.append(f"Machine load (1-minute average as each race ended) p10 / p50 / p90: {p10:.1f} / {p50:.1f} / "

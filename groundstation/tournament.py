@@ -282,6 +282,11 @@ def run_tournament(tasks: list[RaceTask], folder: Path | str, workers: int = 1, 
 
 
 # ----------------------------------------------------------------------------- summaries
+def race_loads(rows: Iterable[dict]) -> list[float]:
+    """The machine load each race recorded as it ended (rows recorded before the field have none)."""
+    return [r["machine_load_1min"] for r in rows if r.get("machine_load_1min") is not None]
+
+
 def pair_records(rows: Iterable[dict], by: tuple[str, ...] = ()) -> dict[tuple, dict]:
     """Per (planner A, planner B, *by fields of the task): A's :class:`WinRate`, win reasons per winner,
     overtakes per race, the planners' solve-time percentiles over all their plans' p50 values and the median of
@@ -306,7 +311,7 @@ def pair_records(rows: Iterable[dict], by: tuple[str, ...] = ()) -> dict[tuple, 
             solve[name] = {"median_of_race_p50_ms": round(float(np.median(p50)), 3),
                            "median_of_race_p99_ms": round(float(np.median(p99)), 3),
                            "failures": int(sum(r["players"][i]["failures"] for r in group))}
-        loads = [r["machine_load_1min"] for r in group if r.get("machine_load_1min") is not None]
+        loads = race_loads(group)
         out[key] = {"record": WinRate(wins, losses, draws), "reasons": {k: dict(v) for k, v in reasons.items()},
                     "overtakes_per_race": round(float(np.mean([r["overtakes"] for r in group])), 3),
                     "solve_time": solve,
