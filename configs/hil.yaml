@@ -28,6 +28,9 @@ emulator:
     attitude_noise_std_rad: 0.002
     latency_s: 0.003             # capture -> publication
     dropout_probability: 0.0     # each frame lost with this probability
+    phase_s: 0.0                 # the cameras' frame clock after the IMU's samples (0: a frame at every 5th IMU
+                                 # sample, the worst case for the onboard: pose and IMU sample arrive together;
+                                 # tools/bench_hil --mocap-phase sweeps it)
 groundstation:
   takeoff_height_m: 1.0          # above the pad
   goto_speed_mps: 1.0            # average speed of the transfer to the start position

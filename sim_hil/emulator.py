@@ -2,10 +2,11 @@
 wall clock (``time.monotonic_ns``, shared by every process of a race on one machine).
 
 One loop, paced by the IMU period: it sleeps in ``select`` on the flight controllers' MAVLink sockets; at each
-IMU tick it captures mocap poses (every mocap period; published ``latency_s`` later over Zenoh, at once
-without latency), lets each flight controller send its sensor messages, publishes the ground truth, and then
+IMU tick it lets each flight controller send its sensor messages, publishes the ground truth, and then
 integrates the physics in ``physics_dt_s`` steps one IMU period ahead with the commands received so far (they
-act from the next tick on, as a flight controller's motor update does). When the machine
+act from the next tick on, as a flight controller's motor update does). The mocap cameras run on their own
+clock, ``phase_s`` after the IMU's samples: a frame's pose is the body's at the frame's instant (interpolated
+between the two physics steps around it), published over Zenoh ``latency_s`` after that instant. When the machine
 stalls the loop it catches up (at most ``max_catch_up_steps`` steps at once, then it slips the clock and counts
 the slip).
 
@@ -79,7 +80,7 @@ class _Drone:
                                            spec.fc_port, spec.companion_port, rng, on_event)
         self.pose_pub = P.fast_publisher(session, P.mocap_pose_key(spec.name))
         self.truth_pub = P.fast_publisher(session, P.sim_truth_key(spec.name))
-        self.outage_until_ns = 0
+        self.outage_ns = (0, 0)     # mocap outage: frames captured in [from, until) are lost
         self.pose_seq = 0
         self.truth_seq = 0
 
@@ -100,7 +101,10 @@ class Emulator:
         self._fault = P.Decoder(P.SimFault)
         self._subs = [session.declare_subscriber(P.sim_fault_key(d.spec.name), self._fault_callback(d))
                       for d in self.drones]
-        self._pending: list[tuple[int, int, _Drone, bytes]] = []   # (publish at ns, tie, drone, payload)
+        self._pending: list[tuple[int, int, _Drone, int, bytes]] = []  # (publish at, tie, drone, capture, payload)
+        self._period_ns = round(1e9 / cfg.imu.rate_hz)
+        self._frame_period_ns = round(1e9 / cfg.mocap.rate_hz)
+        self._next_frame_ns = 0      # the mocap clock's next frame (set when the loop starts)
         self._tie = 0
         self.stop = threading.Event()
         self.lateness_ns: list[int] = []
@@ -113,9 +117,10 @@ class Emulator:
             msg = self._fault(sample.payload.to_bytes())
             if msg is None:
                 return
-            until = time.monotonic_ns() + int(msg.duration_s * 1e9)
+            now = time.monotonic_ns()
+            until = now + int(msg.duration_s * 1e9)
             if msg.kind is P.FaultKind.MOCAP_OUTAGE:
-                drone.outage_until_ns = until
+                drone.outage_ns = (now, until)
             elif msg.kind is P.FaultKind.MAVLINK_DOWNLINK:
                 drone.fc.downlink_lost_until_ns = until
             elif msg.kind is P.FaultKind.MAVLINK_UPLINK:
@@ -131,18 +136,16 @@ class Emulator:
     # ------------------------------------------------------------------------------------------- loop
     def run(self) -> None:
         cfg = self.cfg
-        period = round(1e9 / cfg.imu.rate_hz)
-        mocap_period = round(1e9 / cfg.mocap.rate_hz)
+        period = self._period_ns
         truth_period = round(1e9 / cfg.truth_rate_hz)
-        latency = round(cfg.mocap.latency_s * 1e9)
         dt, sub = cfg.physics_dt_s, cfg.substeps
         max_ticks = max(1, cfg.max_catch_up_steps // sub)
         socks = {d.fc.fileno(): d for d in self.drones}
         start = time.monotonic_ns()
         next_tick = start + period
-        next_mocap = next_tick
+        self._next_frame_ns = next_tick + round(cfg.mocap.phase_s * 1e9)
         next_truth = next_tick
-        self._integrate(dt, sub, start)  # the bodies are integrated one IMU period ahead: to next_tick
+        self._integrate(dt, sub, start, start)  # the bodies are integrated one IMU period ahead: to next_tick
         while not self.stop.is_set():
             now = time.monotonic_ns()
             deadline = next_tick if not self._pending else min(next_tick, self._pending[0][0])
@@ -151,28 +154,22 @@ class Emulator:
                 now = time.monotonic_ns()
                 for fd in ready:
                     socks[fd].fc.receive(now)
-            while self._pending and self._pending[0][0] <= now:
-                due, _, drone, payload = heapq.heappop(self._pending)
-                self.pose_delay_ns.append(time.monotonic_ns() - due)
-                drone.pose_pub.put(payload)
+            # Poses first: a frame due at a tick goes out before the flight controllers encode their sensor
+            # messages, as a mocap system does not wait for the IMU.
+            self._publish_due(now)
             if now < next_tick:
                 continue
             behind = (now - next_tick) // period + 1
             if behind > max_ticks:
                 self.slips += 1
                 next_tick += (behind - max_ticks) * period
-                next_mocap = max(next_mocap, next_tick)
                 next_truth = max(next_truth, next_tick)
+                if self._next_frame_ns <= next_tick:  # the frames of the lost time are lost
+                    skipped = (next_tick - self._next_frame_ns) // self._frame_period_ns + 1
+                    self._next_frame_ns += skipped * self._frame_period_ns
             while next_tick <= now:
-                # The bodies are at next_tick already (integrated ahead, below): the cameras see them at the
-                # tick and, without latency, the pose goes out at once, before the flight controllers encode
-                # their sensor messages. (Integrating first put ~0.25 ms of physics between the tick and the
-                # pose.) Commands that arrive during a period act from the next tick on: causal, as a flight
+                # Commands that arrive during a period act from the next tick on: causal, as a flight
                 # controller's motor update, where integrating up to the tick afterwards applied them early.
-                if next_tick >= next_mocap:
-                    next_mocap += mocap_period
-                    for d in self.drones:
-                        self._capture(d, next_tick, latency)
                 for d in self.drones:
                     d.fc.tick(next_tick, now)
                 if next_tick >= next_truth:
@@ -181,18 +178,28 @@ class Emulator:
                         self._publish_truth(d, next_tick)
                 self.lateness_ns.append(now - next_tick)
                 self.ticks += 1
-                self._integrate(dt, sub, now)
+                self._integrate(dt, sub, now, next_tick)
                 next_tick += period
             if len(self.lateness_ns) > 200_000:
                 del self.lateness_ns[:100_000]
 
-    def _integrate(self, dt: float, substeps: int, now: int) -> None:
-        """Every body one IMU period further (``substeps`` physics steps of ``dt``) with the commands held now."""
-        for d in self.drones:
-            for _ in range(substeps):
+    def _integrate(self, dt: float, substeps: int, now: int, t_from: int) -> None:
+        """Every body one IMU period further, from ``t_from`` (ns; ``substeps`` physics steps of ``dt``) with the
+        commands held now; the mocap frames of that period are captured on the way."""
+        period = self._period_ns
+        for j in range(substeps):
+            t0, t1 = t_from + j * period // substeps, t_from + (j + 1) * period // substeps
+            before = [(d.quad.p.copy(), d.quad.quaternion) for d in self.drones] \
+                if self._next_frame_ns <= t1 else None
+            for d in self.drones:
                 report = d.quad.step(dt)
                 if report.touchdown_speed is not None:
                     self._touchdown(d, report.touchdown_speed, report.crashed, now)
+            while self._next_frame_ns <= t1:
+                w = (self._next_frame_ns - t0) / (t1 - t0)
+                for d, (p0, q0) in zip(self.drones, before, strict=True):
+                    self._capture(d, self._next_frame_ns, p0, q0, w)
+                self._next_frame_ns += self._frame_period_ns
 
     def _touchdown(self, d: _Drone, speed: float, crashed: bool, now: int) -> None:
         if crashed:
@@ -202,12 +209,29 @@ class Emulator:
         else:
             self._event(d.spec.name, P.SimEventKind.TOUCHDOWN, speed, f"touchdown at {speed:.2f} m/s", now)
 
-    def _capture(self, d: _Drone, sim_ns: int, latency: int) -> None:
+    def _publish_due(self, now: int) -> None:
+        """Publish the queued poses due by ``now``; a frame captured during its drone's outage is lost."""
+        while self._pending and self._pending[0][0] <= now:
+            due, _, drone, captured, payload = heapq.heappop(self._pending)
+            lost_from, lost_until = drone.outage_ns
+            if lost_from <= captured < lost_until:
+                continue
+            self.pose_delay_ns.append(time.monotonic_ns() - due)
+            drone.pose_pub.put(payload)
+
+    def _capture(self, d: _Drone, stamp_ns: int, p0: np.ndarray, q0: np.ndarray, w: float) -> None:
+        """A mocap frame at ``stamp_ns``, a fraction ``w`` of the last physics step after the state (p0, q0): the
+        pose interpolated to it (linear in position, normalised linear in the quaternion: at 1 kHz the step is
+        <= 3 mrad, where this is slerp to 1e-9), noise added, queued for publication ``latency_s`` later."""
         m = self.cfg.mocap
-        if sim_ns < d.outage_until_ns or (m.dropout_probability > 0 and self.rng.uniform() < m.dropout_probability):
+        if m.dropout_probability > 0 and self.rng.uniform() < m.dropout_probability:
             return
-        p = d.quad.p + self.rng.normal(scale=m.position_noise_std_m, size=3)
-        q = d.quad.quaternion
+        q1 = d.quad.quaternion
+        if q0 @ q1 < 0:
+            q1 = -q1
+        q = (1.0 - w) * q0 + w * q1
+        q /= np.linalg.norm(q)
+        p = (1.0 - w) * p0 + w * d.quad.p + self.rng.normal(scale=m.position_noise_std_m, size=3)
         if m.attitude_noise_std_rad > 0:
             e = self.rng.normal(scale=0.5 * m.attitude_noise_std_rad, size=3)
             dq = np.array([1.0, *e]) / np.sqrt(1.0 + e @ e)
@@ -216,13 +240,9 @@ class Emulator:
             q = np.array([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
                           w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1])
         d.pose_seq += 1
-        payload = P.MocapPose(sim_ns, p, q, d.pose_seq).encode()
-        if latency == 0:
-            self.pose_delay_ns.append(time.monotonic_ns() - sim_ns)
-            d.pose_pub.put(payload)
-        else:
-            self._tie += 1
-            heapq.heappush(self._pending, (sim_ns + latency, self._tie, d, payload))
+        self._tie += 1
+        heapq.heappush(self._pending, (stamp_ns + round(m.latency_s * 1e9), self._tie, d, stamp_ns,
+                                       P.MocapPose(stamp_ns, p, q, d.pose_seq).encode()))
 
     def _publish_truth(self, d: _Drone, sim_ns: int) -> None:
         q = d.quad

@@ -92,9 +92,11 @@ class MocapSettings:
     attitude_noise_std_rad: float
     latency_s: float
     dropout_probability: float
+    phase_s: float = 0.0
 
     def __post_init__(self):
         require(self.rate_hz > 0, "rate_hz", "must be positive")
+        require(0 <= self.phase_s < 1.0 / self.rate_hz, "phase_s", "must be in [0, 1 / rate_hz) s")
         require(self.position_noise_std_m >= 0, "position_noise_std_m", "must be >= 0")
         require(self.attitude_noise_std_rad >= 0, "attitude_noise_std_rad", "must be >= 0")
         require(0 <= self.latency_s < 1.0, "latency_s", "must be in [0, 1) s")

@@ -14,6 +14,10 @@ What is measured, on the monotonic clock every process of one machine shares:
   emulator with zero mocap latency (``--mocap-latency``, default 0), so capture = publication and this is the
   stack's own latency (Zenoh transport + EKF update + control + MAVLink send); ``arrival-to-command`` starts at
   the onboard's Zenoh callback;
+- mocap phase (``--mocap-phase``, one or more values, s): where the cameras' frame clock stands against the
+  IMU's samples (configs/hil.yaml ``emulator.mocap.phase_s``; real mocap and flight controller clocks are not
+  aligned). At phase 0 a pose and an IMU sample reach the onboard together and the pose waits for the IMU
+  sample's control step; several phases run one after the other and a summary compares them;
 - reference latency: a reference's publication stamp (just before ``put``) to its arrival in the onboard's
   callback;
 - CPU per process: user + system time over the race's wall time (100% = one core).
@@ -163,6 +167,38 @@ def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_laten
             "emulator": {k: emulator[k] for k in ("ticks", "slips", "tick_lateness_ms", "pose_publish_delay_ms")}}
 
 
+def hil_config_with_phase(hil_config: str | None, phase_s: float, work: Path) -> str:
+    """A copy of the emulator settings (``hil_config`` or configs/hil.yaml) with the mocap phase set; validated
+    when the emulator loads it."""
+    import yaml
+
+    import configs
+
+    source = Path(hil_config) if hil_config else configs.CONFIG_DIR / "hil.yaml"
+    data = yaml.safe_load(source.read_text())
+    data["emulator"]["mocap"]["phase_s"] = phase_s
+    path = work / f"hil-phase-{phase_s * 1e3:g}ms.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return str(path)
+
+
+def _config_phase(hil_config: str | None) -> float:
+    from sim_hil.hil_config import load_emulator_config
+
+    return load_emulator_config(hil_config).mocap.phase_s
+
+
+def phase_summary(runs: list[dict]) -> str:
+    """One row per mocap phase: the targets' figures (ms) of each run's onboard."""
+    lines = [f"  {'phase ms':<10}{'m2c p50':>9}{'m2c p90':>9}{'m2c p99':>9}{'jitter p99':>12}{'ref p50':>9}"]
+    for run in runs:
+        m = run["metrics"]["onboard-d0"]
+        m2c, jit, ref = m["mocap_to_command_ms"], m["period_jitter_ms"], m["reference_latency_ms"]
+        lines.append(f"  {run['mocap_phase_s'] * 1e3:<10g}{m2c['p50']:>9.3f}{m2c['p90']:>9.3f}{m2c['p99']:>9.3f}"
+                     f"{jit['p99']:>12.3f}{ref['p50']:>9.3f}")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="bench_hil", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="kind", required=True)
@@ -170,12 +206,16 @@ def main(argv: list[str] | None = None) -> int:
     ob.add_argument("--seconds", type=float, default=20.0)
     ob.add_argument("--mocap-latency", type=float, default=0.0, help="emulated mocap latency, s (default 0)")
     ob.add_argument("--speed", type=float, default=2.0, help="circle speed, m/s")
+    ob.add_argument("--mocap-phase", type=float, nargs="+", default=None, metavar="S",
+                    help="mocap frame clock after the IMU samples, s (several: one run each; default: the config's)")
     race = sub.add_parser("race", help="a two-drone HIL race through groundstation race --world hil")
     race.add_argument("--players", nargs=2, default=["mpc_cvel", "mpc_sopt"])
     race.add_argument("--laps", type=int, default=1)
     race.add_argument("--seed", type=int, default=0)
     race.add_argument("--track", default="lemniscate")
     race.add_argument("--mocap-latency", type=float, default=0.0, help="emulated mocap latency, s (default 0)")
+    race.add_argument("--mocap-phase", type=float, default=None, metavar="S",
+                      help="mocap frame clock after the IMU samples, s (default: the config's)")
     for p in (ob, race):
         p.add_argument("--out", default=None, help="write the figures as JSON here")
         p.add_argument("--keep", default=None, help="keep the process logs and metrics in this folder")
@@ -186,13 +226,29 @@ def main(argv: list[str] | None = None) -> int:
         work = Path(args.keep) if args.keep else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         if args.kind == "onboard":
-            res = bench_onboard(args.seconds, args.mocap_latency, args.speed, work, args.hil_config,
-                                args.onboard_config)
+            runs = []
+            for phase in args.mocap_phase or [None]:
+                hil_config = args.hil_config if phase is None else hil_config_with_phase(args.hil_config, phase, work)
+                run = bench_onboard(args.seconds, args.mocap_latency, args.speed, work, hil_config,
+                                    args.onboard_config)
+                run["mocap_phase_s"] = phase if phase is not None else _config_phase(args.hil_config)
+                runs.append(run)
+                if len(args.mocap_phase or []) > 1:
+                    print(f"mocap phase {run['mocap_phase_s'] * 1e3:g} ms:")
+                    print(table(run["metrics"]), flush=True)
+            res = runs[-1] if len(runs) == 1 else {**runs[-1], "runs": runs}
         else:
-            res = bench_race(args.players, args.laps, args.seed, args.track, args.mocap_latency, work, args.hil_config,
+            hil_config = args.hil_config if args.mocap_phase is None else \
+                hil_config_with_phase(args.hil_config, args.mocap_phase, work)
+            res = bench_race(args.players, args.laps, args.seed, args.track, args.mocap_latency, work, hil_config,
                              args.onboard_config)
+            res["mocap_phase_s"] = args.mocap_phase if args.mocap_phase is not None else _config_phase(args.hil_config)
     res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
-    print(table(res["metrics"]))
+    if "runs" in res:
+        print("by mocap phase (ms):")
+        print(phase_summary(res["runs"]))
+    else:
+        print(table(res["metrics"]))
     print("CPU per process (100% = one core): " + ", ".join(f"{k} {v}%" for k, v in res["cpu_percent"].items()))
     if args.kind == "race":
         print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}); crashes {res['crashes'] or 'none'}"
