@@ -13,7 +13,10 @@ from onboard.config import CONFIG_DIR, load, require, resolve
 
 @dataclass(frozen=True)
 class VehicleModel:
-    """The controller's model of the airframe (same file format as the emulator's truth)."""
+    """A quadrotor airframe (``configs/vehicles/*.yaml``): rigid body, four rotors (thrust and drag torque ~
+    omega^2, first-order lag), linear drag. The controller's model of it and the emulator's truth
+    (``sim_hil``) are this one class; a test flies the onboard on a model that differs from the truth by
+    giving the two different files."""
 
     name: str
     mass_kg: float
@@ -31,11 +34,15 @@ class VehicleModel:
         require(self.mass_kg > 0, "mass_kg", "must be positive")
         require(all(i > 0 for i in self.inertia_kgm2), "inertia_kgm2", "moments must be positive")
         require(len(self.rotor_positions_m) == 4, "rotor_positions_m", "a quadrotor has 4 rotors")
-        require(len(self.rotor_yaw_signs) == 4 and sum(self.rotor_yaw_signs) == 0, "rotor_yaw_signs",
-                "four signs (1 or -1), two each way")
+        require(len(self.rotor_yaw_signs) == 4 and all(abs(s) == 1 for s in self.rotor_yaw_signs)
+                and sum(self.rotor_yaw_signs) == 0, "rotor_yaw_signs", "four signs (1 or -1), two each way")
         require(self.thrust_coeff > 0 and self.torque_coeff > 0, "thrust_coeff", "coefficients must be positive")
         require(0 <= self.omega_min_radps < self.omega_max_radps, "omega_max_radps", "must exceed omega_min_radps")
         require(self.motor_time_constant_s > 0, "motor_time_constant_s", "must be positive")
+        require(len(self.drag_coeff) == 3 and all(d >= 0 for d in self.drag_coeff), "drag_coeff",
+                "three coefficients, each >= 0")
+        require(4 * self.thrust_coeff * self.omega_max_radps**2 > 9.81 * self.mass_kg, "omega_max_radps",
+                "the rotors cannot lift the vehicle")
 
     @property
     def allocation(self) -> np.ndarray:

@@ -29,8 +29,9 @@ import numpy as np
 
 from onboard import protocol as P
 from onboard.cli import set_realtime
+from onboard.settings import VehicleModel
 from sim_hil.flight_controller import FlightControllerEmulator
-from sim_hil.hil_config import EmulatorConfig, VehicleParams
+from sim_hil.hil_config import EmulatorConfig
 from sim_hil.quadrotor import Quadrotor
 
 
@@ -72,7 +73,7 @@ class DroneSpec:
 
 
 class _Drone:
-    def __init__(self, spec: DroneSpec, cfg: EmulatorConfig, vehicle: VehicleParams, rng: np.random.Generator,
+    def __init__(self, spec: DroneSpec, cfg: EmulatorConfig, vehicle: VehicleModel, rng: np.random.Generator,
                  session, on_event):
         self.spec = spec
         self.quad = Quadrotor(vehicle, np.array(spec.position), spec.yaw, cfg.ground_z_m, cfg.crash_speed_mps)
@@ -86,7 +87,7 @@ class _Drone:
 
 
 class Emulator:
-    def __init__(self, cfg: EmulatorConfig, vehicle: VehicleParams, specs: list[DroneSpec], session, seed: int = 0):
+    def __init__(self, cfg: EmulatorConfig, vehicle: VehicleModel, specs: list[DroneSpec], session, seed: int = 0):
         if not specs:
             raise ValueError("the emulator needs at least one --drone")
         if len({s.name for s in specs}) != len(specs):

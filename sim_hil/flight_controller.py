@@ -29,7 +29,8 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.protocol import MAX_RATE_RADPS, SimEventKind
-from sim_hil.hil_config import FlightControllerSettings, ImuSettings, VehicleParams
+from onboard.settings import VehicleModel
+from sim_hil.hil_config import FlightControllerSettings, ImuSettings
 from sim_hil.quadrotor import Quadrotor, cross
 
 FORCE_DISARM_MAGIC = 21196
@@ -41,7 +42,7 @@ class FlightControllerEmulator:
     """MAVLink side of one emulated drone. Call :meth:`receive` when its socket is readable, :meth:`tick`
     once per IMU period after the physics has advanced, with the monotonic time in ns."""
 
-    def __init__(self, name: str, quad: Quadrotor, vehicle: VehicleParams, fc: FlightControllerSettings,
+    def __init__(self, name: str, quad: Quadrotor, vehicle: VehicleModel, fc: FlightControllerSettings,
                  imu: ImuSettings, fc_port: int, companion_port: int, rng: np.random.Generator,
                  on_event: Callable[[str, SimEventKind, float, str, int], None]):
         self.name = name

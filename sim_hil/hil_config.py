@@ -1,8 +1,7 @@
-"""Settings of the HIL emulator (``configs/hil.yaml``, section ``emulator``) and the vehicle it simulates
-(``configs/vehicles/*.yaml``): typed, frozen, validated (``planners.config``).
-
-The vehicle file is read here for the emulator's truth model and, independently, by ``onboard.settings`` for
-the controller's model, so a test can fly the onboard on a model that differs from the true vehicle.
+"""Settings of the HIL emulator (``configs/hil.yaml``, section ``emulator``): typed, frozen, validated
+(``planners.config``). The vehicle it simulates (``configs/vehicles/*.yaml``) is the onboard's
+:class:`onboard.settings.VehicleModel`, read by the onboard's loader: one definition of the airframe for the
+emulator's truth and the controller's model.
 """
 
 from __future__ import annotations
@@ -10,48 +9,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import numpy as np
-
 import configs
-from planners.config import load_config, require
-
-
-@dataclass(frozen=True)
-class VehicleParams:
-    """A quadrotor: rigid body, four rotors (thrust and drag torque ~ omega^2, first-order lag), linear drag."""
-
-    name: str
-    mass_kg: float
-    inertia_kgm2: tuple[float, float, float]
-    rotor_positions_m: tuple[tuple[float, float, float], ...]
-    rotor_yaw_signs: tuple[float, ...]
-    thrust_coeff: float
-    torque_coeff: float
-    omega_min_radps: float
-    omega_max_radps: float
-    motor_time_constant_s: float
-    drag_coeff: tuple[float, float, float]
-
-    def __post_init__(self):
-        require(self.mass_kg > 0, "mass_kg", "must be positive")
-        require(all(i > 0 for i in self.inertia_kgm2), "inertia_kgm2", "moments must be positive")
-        require(len(self.rotor_positions_m) == 4, "rotor_positions_m", "a quadrotor has 4 rotors")
-        require(len(self.rotor_yaw_signs) == 4 and all(abs(s) == 1 for s in self.rotor_yaw_signs),
-                "rotor_yaw_signs", "four signs, each 1 or -1")
-        require(sum(self.rotor_yaw_signs) == 0, "rotor_yaw_signs", "two rotors must spin each way")
-        require(self.thrust_coeff > 0 and self.torque_coeff > 0, "thrust_coeff", "coefficients must be positive")
-        require(0 <= self.omega_min_radps < self.omega_max_radps, "omega_max_radps", "must exceed omega_min_radps")
-        require(self.motor_time_constant_s > 0, "motor_time_constant_s", "must be positive")
-        require(all(d >= 0 for d in self.drag_coeff), "drag_coeff", "must be >= 0")
-        require(4 * self.thrust_coeff * self.omega_max_radps**2 > 9.81 * self.mass_kg, "omega_max_radps",
-                "the rotors cannot lift the vehicle")
-
-    @property
-    def allocation(self) -> np.ndarray:
-        """(4, 4) map from rotor thrusts (N) to [collective thrust N, torque x, y, z N m] (body FLU)."""
-        r = np.asarray(self.rotor_positions_m)
-        kappa = self.torque_coeff / self.thrust_coeff
-        return np.vstack([np.ones(4), r[:, 1], -r[:, 0], kappa * np.asarray(self.rotor_yaw_signs, float)])
+from onboard.config import ConfigError as OnboardConfigError
+from onboard.settings import VehicleModel, load_vehicle_model
+from planners.config import ConfigError, load_config, require
 
 
 @dataclass(frozen=True)
@@ -134,8 +95,13 @@ class EmulatorConfig:
         return round(1.0 / (self.imu.rate_hz * self.physics_dt_s))
 
 
-def load_vehicle(name_or_path: str | Path) -> VehicleParams:
-    return load_config(VehicleParams, configs.resolve("vehicles", name_or_path))
+def load_vehicle(name_or_path: str | Path) -> VehicleModel:
+    """The vehicle file (a shipped name or a path), by the onboard's loader; a bad file raises this package's
+    :class:`planners.config.ConfigError` (file, field, reason) like every other config of the groundstation."""
+    try:
+        return load_vehicle_model(name_or_path)
+    except OnboardConfigError as exc:
+        raise ConfigError(exc.file, exc.field, exc.reason) from None
 
 
 def load_emulator_config(path: str | Path | None = None) -> EmulatorConfig:

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_hil.hil_config import VehicleParams
+from onboard.settings import VehicleModel
 
 GRAVITY = 9.81
 
@@ -82,7 +82,7 @@ class StepReport:
 class Quadrotor:
     """One vehicle's true state and dynamics."""
 
-    def __init__(self, params: VehicleParams, position: np.ndarray, yaw: float = 0.0, ground_z: float = 0.0,
+    def __init__(self, params: VehicleModel, position: np.ndarray, yaw: float = 0.0, ground_z: float = 0.0,
                  crash_speed: float = 1.0):
         self.params = params
         self.ground_z = ground_z

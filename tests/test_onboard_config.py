@@ -74,9 +74,22 @@ def test_errors_name_file_field_and_reason(tmp_path):
 def test_shipped_configs_load():
     cfg = load_onboard_config()
     model = load_vehicle_model(cfg.vehicle)
-    truth = load_vehicle(cfg.vehicle)
-    assert model.mass_kg == truth.mass_kg and (model.allocation == truth.allocation).all()
+    assert load_vehicle(cfg.vehicle) == model            # the emulator's truth: the same class, the same loader
     assert load_emulator_config().substeps == 2
+
+
+def test_a_bad_vehicle_file_names_file_and_field_for_the_emulator_and_the_onboard(tmp_path):
+    from onboard.config import ConfigError as OnboardConfigError
+    from planners.config import ConfigError as GroundConfigError
+
+    text = open("configs/vehicles/agilicious.yaml").read()
+    heavy = tmp_path / "heavy.yaml"
+    heavy.write_text(text.replace("mass_kg: 0.752", "mass_kg: 7.52"))
+    for loader, error in ((load_vehicle, GroundConfigError), (load_vehicle_model, OnboardConfigError)):
+        with pytest.raises(error) as info:
+            loader(str(heavy))
+        assert info.value.file == str(heavy.resolve()) and info.value.field == "omega_max_radps"
+        assert "cannot lift" in info.value.reason
 
 
 def test_command_lines_exit_2_on_bad_config(tmp_path):
