@@ -430,3 +430,37 @@ def test_the_guard_corridor_is_the_distance_to_the_centre_line():
     assert not planner._off_corridor(centre, 3.0)
     assert not planner._off_corridor(inside, 3.0)
     assert planner._off_corridor(outside, 3.0)
+
+
+def test_the_ablation_variants_change_only_what_they_name():
+    """tools/lmpg_ablation: ``lmpg_mix`` predicts with the other checkpoint's opponent network and plans with its
+    own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros."""
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+    from planners.registry import PlannerContext, make_planner
+    from tools.lmpg_ablation import register_variants
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    other = model_path("lmpg_lissajous")
+    register_variants(prediction=str(other))
+    ctx = PlannerContext(track, rules, config, timed=False)
+    shipped = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"))
+    lissajous = LMPGPlanner(track, rules, config, other)
+    mix, cvel = make_planner("lmpg_mix", ctx), make_planner("lmpg_cvel_prediction", ctx)
+    p0 = track.position(1.0)
+    players = (PlayerState(p0, 1.5 * track.tangent(1.0), np.zeros(3), 1.0),
+               PlayerState(track.position(1.6), 1.8 * track.tangent(1.6), np.zeros(3), 1.6))
+    ego, _ = shipped._state(players[0])
+    opp, _ = shipped._state(players[1])
+    assert np.allclose(mix.predict(opp, ego, False), lissajous.predict(opp, ego, False))
+    assert not np.allclose(mix.predict(opp, ego, False), shipped.predict(opp, ego, False))
+    assert np.allclose(mix.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))
+    xs = cvel.predict(opp, ego, False)
+    t = shipped.model.dt * np.arange(shipped.model.horizon + 1)
+    assert np.allclose(xs[:, 0:3], players[1].p + t[:, None] * players[1].v)
+    cold = make_planner("lmpg_cold_repair", ctx)
+    seen = []
+    cold._repair.solve = lambda *a, us_guess, **k: seen.append(us_guess.copy()) or shipped._repair.solve(
+        *a, us_guess=us_guess, **k)
+    cold._guard(Observation(0.0, 0, players, 0), ego, np.ones((shipped.model.horizon, 4)), None)
+    assert len(seen) == 1 and not seen[0].any()

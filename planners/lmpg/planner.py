@@ -109,6 +109,13 @@ class LMPGPlanner:
         obs = encode_one(self.track, ego, opp, attacker, self.observation, rows)
         return self._project[slot](self._mlps[slot](obs), ego, self.relax)
 
+    def predict(self, opp: np.ndarray, ego: np.ndarray, opp_attacks: bool,
+                opp_rows: np.ndarray | None = None) -> np.ndarray | None:
+        """The opponent's predicted states (K + 1, 11): its own network's strategy (slot 1) rolled out; None if
+        its QP fails. (The guard's repair avoids this prediction as the attacker.)"""
+        u_opp = self.strategy(1, opp, ego, opp_attacks, opp_rows)
+        return self.model.rollout(opp, u_opp) if u_opp is not None else None
+
     def _state(self, player) -> tuple[np.ndarray, np.ndarray]:
         """A player's planner-model state and its lookahead rows (one C call gives both the tangent and the
         centre-line points the encoding needs)."""
@@ -127,8 +134,7 @@ class LMPGPlanner:
             us = self.strategy(0, ego_state, opp_state, obs.ego_is_attacker, ego_rows)
             prediction = None
             if opp_state is not None:
-                u_opp = self.strategy(1, opp_state, ego_state, obs.attacker == opp_index, opp_rows)
-                prediction = self.model.rollout(opp_state, u_opp) if u_opp is not None else None
+                prediction = self.predict(opp_state, ego_state, obs.attacker == opp_index, opp_rows)
         except Exception as exc:  # never crash a race
             return self._fallback(obs, start, f"LMPG raised {type(exc).__name__}: {exc}")
         if us is None:
