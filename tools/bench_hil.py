@@ -167,25 +167,22 @@ def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_laten
             "emulator": {k: emulator[k] for k in ("ticks", "slips", "tick_lateness_ms", "pose_publish_delay_ms")}}
 
 
-def hil_config_with_phase(hil_config: str | None, phase_s: float, work: Path) -> str:
-    """A copy of the emulator settings (``hil_config`` or configs/hil.yaml) with the mocap phase set; validated
-    when the emulator loads it."""
+def with_mocap_phase(hil_config: str | None, phase_s: float | None, work: Path) -> tuple[str | None, float]:
+    """The emulator settings to run (``hil_config`` or configs/hil.yaml) and their mocap phase: with ``phase_s``
+    a copy with the phase set (validated when the emulator loads it), without it the file as it is."""
     import yaml
 
     import configs
+    from sim_hil.hil_config import load_emulator_config
 
+    if phase_s is None:
+        return hil_config, load_emulator_config(hil_config).mocap.phase_s
     source = Path(hil_config) if hil_config else configs.CONFIG_DIR / "hil.yaml"
     data = yaml.safe_load(source.read_text())
     data["emulator"]["mocap"]["phase_s"] = phase_s
     path = work / f"hil-phase-{phase_s * 1e3:g}ms.yaml"
     path.write_text(yaml.safe_dump(data, sort_keys=False))
-    return str(path)
-
-
-def _config_phase(hil_config: str | None) -> float:
-    from sim_hil.hil_config import load_emulator_config
-
-    return load_emulator_config(hil_config).mocap.phase_s
+    return str(path), phase_s
 
 
 def phase_summary(runs: list[dict]) -> str:
@@ -228,21 +225,20 @@ def main(argv: list[str] | None = None) -> int:
         if args.kind == "onboard":
             runs = []
             for phase in args.mocap_phase or [None]:
-                hil_config = args.hil_config if phase is None else hil_config_with_phase(args.hil_config, phase, work)
+                hil_config, phase_s = with_mocap_phase(args.hil_config, phase, work)
                 run = bench_onboard(args.seconds, args.mocap_latency, args.speed, work, hil_config,
                                     args.onboard_config)
-                run["mocap_phase_s"] = phase if phase is not None else _config_phase(args.hil_config)
+                run["mocap_phase_s"] = phase_s
                 runs.append(run)
                 if len(args.mocap_phase or []) > 1:
                     print(f"mocap phase {run['mocap_phase_s'] * 1e3:g} ms:")
                     print(table(run["metrics"]), flush=True)
             res = runs[-1] if len(runs) == 1 else {**runs[-1], "runs": runs}
         else:
-            hil_config = args.hil_config if args.mocap_phase is None else \
-                hil_config_with_phase(args.hil_config, args.mocap_phase, work)
+            hil_config, phase_s = with_mocap_phase(args.hil_config, args.mocap_phase, work)
             res = bench_race(args.players, args.laps, args.seed, args.track, args.mocap_latency, work, hil_config,
                              args.onboard_config)
-            res["mocap_phase_s"] = args.mocap_phase if args.mocap_phase is not None else _config_phase(args.hil_config)
+            res["mocap_phase_s"] = phase_s
     res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
     if "runs" in res:
         print("by mocap phase (ms):")
