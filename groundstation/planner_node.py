@@ -82,6 +82,7 @@ class PlannerNode:
         self.statuses: Counter = Counter()
         self.messages: Counter = Counter()
         self.published = 0
+        self.guarded = 0
         self._seq = 0
         self._warm_up()
         self._token = session.liveliness().declare_token(P.alive_key(f"{self.ego}-planner"))
@@ -146,6 +147,7 @@ class PlannerNode:
             self.cpu_times.append(time.thread_time() - cpu0)
             self.iterations.append(plan.iterations)
             self.statuses[plan.status.value] += 1
+            self.guarded += bool(plan.extras.get("guarded", False))
             if plan.message and not plan.status.has_new_plan:
                 self.messages[plan.message] += 1
             if plan.status is not PlanStatus.FAILED and not self.stop.is_set():
@@ -167,7 +169,7 @@ class PlannerNode:
     def metrics(self) -> dict:
         return {"planner": self.planner.name, "drone": self.ego, "solve_times_s": self.solve_times,
                 "cpu_times_s": self.cpu_times, "iterations": self.iterations, "statuses": dict(self.statuses),
-                "messages": dict(self.messages), "published": self.published}
+                "messages": dict(self.messages), "published": self.published, "guarded": self.guarded}
 
     def close(self) -> None:
         self._token.undeclare()

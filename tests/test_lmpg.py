@@ -368,6 +368,52 @@ def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_pat
     assert tested >= 5 and guarded.guarded == tested
 
 
+def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(tmp_path):
+    """On a starved machine the guard's SQP stops at its wall-clock budget after one iteration, with a plan
+    barely changed from the policy's (HIL races on this 2-core machine flew such plans into R6). Such a repair,
+    still over the speed limit, is refused: the planner keeps its previous plan (FALLBACK) or, without one,
+    reports FAILED; a planner given the time repairs the same states (OK, within the limit)."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlanStatus, PlayerState
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.epoch = 0
+    trainer._save(tmp_path / "checkpoint.pt")
+    game = trainer.game
+    track = game.tracks[0]
+    starved_cfg = replace(game.config, sqp=replace(game.config.sqp, time_budget_s=1e-9))
+    starved = LMPGPlanner(track, game.rules, starved_cfg, tmp_path / "checkpoint.pt", timed=True)
+    patient = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    limit = game.rules.max_speed(True) - starved.guard_margin
+    g = starved._guard_stages
+    rng = np.random.default_rng(7)
+    refused = 0
+    for trial in range(60):
+        s = rng.uniform(0, track.length)
+        players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si) + rng.normal(scale=0.1, size=3),
+                                    rng.normal(scale=0.5, size=3), float(si)) for si in (s, s + 1.5))
+        obs = Observation(0.1 * trial, 0, players, 0)
+        previous = starved.last
+        plan = starved.plan(obs)
+        fast = np.max(np.linalg.norm(plan.states[1:1 + g, 3:6], axis=1)) > limit
+        if plan.status is PlanStatus.OK:
+            assert not fast, "a plan over the guard's limit went out as OK"
+            continue
+        refused += 1
+        assert "stopped unconverged" in plan.message and "speed" in plan.message
+        if previous is not None and obs.t < previous.t_end:
+            assert plan.status is PlanStatus.FALLBACK and plan.t0 == previous.t0
+            np.testing.assert_array_equal(plan.states, previous.states)
+        else:
+            assert plan.status is PlanStatus.FAILED
+        good = patient.plan(obs)
+        assert good.status is PlanStatus.OK and good.extras["guarded"]
+        assert np.max(np.linalg.norm(good.states[1:1 + g, 3:6], axis=1)) <= game.rules.max_speed(True)
+    assert refused >= 5 and starved.guard_rejections == refused
+
+
 def test_a_missing_model_names_the_shipped_ones_and_the_command():
     from planners.lmpg.planner import ModelNotFound, model_path
 

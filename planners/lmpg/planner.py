@@ -13,7 +13,10 @@ closer to the predicted defender than R3's radius plus ``collision_margin_m``, o
 the centre line (gates, R4; track limit, R5), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves:
 this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
 strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records (and the
-race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy.
+race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair
+that fails, or stops unconverged (the SQP's wall-clock budget on a loaded machine) while the plan still breaks
+one of the guard's conditions, is not flown: the planner keeps its previous plan (``FALLBACK``, counted in
+``guard_rejections``), as the MPCs do when their solve fails. A converged repair is flown as the MPC would fly it.
 """
 
 from __future__ import annotations
@@ -97,6 +100,7 @@ class LMPGPlanner:
             repair_cfg = replace(repair_cfg, margins=replace(repair_cfg.margins, speed_mps=float(trained_margin)))
         self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if self.guard else None
         self.guarded = 0
+        self.guard_rejections = 0   # repairs that failed, or stopped unconverged and still unsafe: previous plan
         self.last: Plan | None = None
 
     def reset(self) -> None:
@@ -141,21 +145,42 @@ class LMPGPlanner:
             return self._fallback(obs, start, "the trajectory QP failed")
         states = self.model.rollout(ego_state, us)
         guarded = False
-        if self.guard:
-            g = self._guard_stages
-            limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
-            too_fast = np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)) > limit
-            too_close = obs.ego_is_attacker and prediction is not None and np.min(
-                np.linalg.norm(states[1:1 + g, 0:3] - prediction[1:1 + g, 0:3], axis=1)) < self.guard_distance
-            if too_fast or too_close or self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
-                repaired = self._guard(obs, ego_state, us, prediction)
-                if repaired is not None:
-                    us, states, guarded = repaired.us, repaired.xs, True
-                    self.guarded += 1
+        if self.guard and self._unsafe(obs, states, prediction):
+            repaired = self._guard(obs, ego_state, us, prediction)
+            problem = ""
+            if not repaired.status.has_new_plan:
+                problem = f"the guard's repair failed: {repaired.message}"
+            elif repaired.status is not PlanStatus.OK:
+                # an SQP stopped early (its wall-clock budget on a loaded machine: one iteration) can return the
+                # policy's plan almost unchanged; a converged repair is flown as the MPC would fly it
+                unsafe = self._unsafe(obs, repaired.xs, prediction)
+                if unsafe:
+                    problem = (f"the guard's repair stopped unconverged ({repaired.status.value}, "
+                               f"{repaired.iterations} iterations) and is still unsafe: {unsafe}")
+            if problem:
+                self.guard_rejections += 1
+                return self._fallback(obs, start, problem)
+            us, states, guarded = repaired.us, repaired.xs, True
+            self.guarded += 1
         plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
                     extras={"guarded": guarded})
         self.last = plan
         return plan
+
+    def _unsafe(self, obs: Observation, states: np.ndarray, prediction: np.ndarray | None) -> str:
+        """Why ``states`` (K + 1, 11) must not be flown, within the guard's horizon: '' if they may."""
+        g = self._guard_stages
+        limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
+        speed = float(np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)))
+        if speed > limit:
+            return f"speed {speed:.2f} m/s over {limit:.3f} (R6 less the guard's margin)"
+        if obs.ego_is_attacker and prediction is not None:
+            gap = float(np.min(np.linalg.norm(states[1:1 + g, 0:3] - prediction[1:1 + g, 0:3], axis=1)))
+            if gap < self.guard_distance:
+                return f"{gap:.2f} m from the predicted defender (R3 needs {self.guard_distance:.2f} with the margin)"
+        if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
+            return f"further than {self.guard_corridor} m from the centre line"
+        return ""
 
     def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
         """Whether any of ``positions`` (n, 3) is further than ``lmpg_guard.corridor_m`` from the centre line (gates
@@ -170,7 +195,7 @@ class LMPGPlanner:
         return False
 
     def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
-        """The SQP's answer to this step's problem from the policy's strategy, or None if it fails."""
+        """The SQP's answer to this step's problem from the policy's strategy (any status)."""
         k = self.model.horizon
         if prediction is None:
             p_opp, v_theta_opp = np.tile([0.0, 0.0, 1.0e3], (k, 1)), 0.0
@@ -180,7 +205,7 @@ class LMPGPlanner:
         result = self._repair.solve(obs.t, ego_state, p_opp, attacker=attacker,
                                     collision=attacker and prediction is not None, v_theta_opp=v_theta_opp,
                                     us_guess=us)
-        return result if result.status.has_new_plan else None
+        return result
 
     def _fallback(self, obs: Observation, start: float, message: str) -> Plan:
         elapsed = time.perf_counter() - start
