@@ -54,3 +54,6 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   corridor_m: 0.0         # than this from the centre line (0: off; 0.6 turned lmpg_gen's R4/R5 losses into
                           # lead-time losses, 5 of 40 wins either way, and cost lmpg 57 % -> 35 % in async) ...
   horizon_s: 0.5          # ... in its first 0.5 s (replanning every 50 ms plus the longest delay flown, 0.3 s)
+  repair_time_budget_s: 0.15  # the repair's SQP budget (wall clock); a repair stopped by it while still
+                          # unsafe is not flown (previous plan instead). 0.05 (sqp.time_budget_s) cut most repairs on
+                          # the 2-core machine during HIL races (planner solve p50 36-67 ms there)

@@ -44,6 +44,20 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def reference_of(plan, race_t0_ns: int, stamp_ns: int, seq: int):
+    """The timed trajectory a drone flies for ``plan`` (its knots on the race clock from ``race_t0_ns``): only the
+    part the planner vouches for (``Plan.checked_s``): past its end a drone whose planner stalls hovers and then
+    lands (the onboard's lost-reference rule) instead of flying on into an unchecked plan."""
+    from onboard import protocol as P
+
+    knots = plan.horizon + 1
+    if plan.checked_s is not None:
+        knots = min(knots, max(2, int(np.ceil(plan.checked_s / plan.dt - 1e-9)) + 1))
+    return P.Reference(race_t0_ns + round(plan.t0 * 1e9), plan.dt, plan.states[:knots, 0:3],
+                       plan.states[:knots, 3:6], plan.states[:knots, 6:9], plan.inputs[:knots - 1, 0:3], 0.0,
+                       P.ReferenceFlag(0), stamp_ns, seq)
+
+
 class PlannerNode:
     def __init__(self, args, session):
         from dataclasses import replace
@@ -158,12 +172,8 @@ class PlannerNode:
                 self.stop.wait(rest)
 
     def _publish(self, plan, race_t0_ns: int) -> None:
-        P = self.P
         self._seq += 1
-        ref = P.Reference(race_t0_ns + round(plan.t0 * 1e9), plan.dt, plan.states[:, 0:3], plan.states[:, 3:6],
-                          plan.states[:, 6:9], plan.inputs[:, 0:3], 0.0, P.ReferenceFlag(0), time.monotonic_ns(),
-                          self._seq)
-        self._pub.put(ref.encode())
+        self._pub.put(reference_of(plan, race_t0_ns, time.monotonic_ns(), self._seq).encode())
         self.published += 1
 
     def metrics(self) -> dict:

@@ -83,6 +83,7 @@ class Plan:
     cost: float = float("nan")
     message: str = ""
     extras: dict = field(default_factory=dict)
+    checked_s: float | None = None      # the planner vouches for the plan this long from t0 (None: all of it)
 
     @property
     def horizon(self) -> int:

@@ -90,10 +90,12 @@ class LMPGGuardSettings:
     collision_margin_m: float
     corridor_m: float
     horizon_s: float
+    repair_time_budget_s: float   # the repair's SQP wall-clock budget (an unconverged, still unsafe one is refused)
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
         require(self.horizon_s > 0, "horizon_s", "must be positive")
+        require(self.repair_time_budget_s > 0, "repair_time_budget_s", "must be positive")
         require(self.collision_margin_m >= 0, "collision_margin_m", "must be >= 0")
         require(self.corridor_m >= 0, "corridor_m", "must be >= 0 (0: no corridor check)")
 

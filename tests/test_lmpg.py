@@ -383,7 +383,7 @@ def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(t
     trainer._save(tmp_path / "checkpoint.pt")
     game = trainer.game
     track = game.tracks[0]
-    starved_cfg = replace(game.config, sqp=replace(game.config.sqp, time_budget_s=1e-9))
+    starved_cfg = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, repair_time_budget_s=1e-9))
     starved = LMPGPlanner(track, game.rules, starved_cfg, tmp_path / "checkpoint.pt", timed=True)
     patient = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
     limit = game.rules.max_speed(True) - starved.guard_margin
@@ -412,6 +412,45 @@ def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(t
         assert good.status is PlanStatus.OK and good.extras["guarded"]
         assert np.max(np.linalg.norm(good.states[1:1 + g, 3:6], axis=1)) <= game.rules.max_speed(True)
     assert refused >= 5 and starved.guard_rejections == refused
+
+
+def test_a_drone_is_sent_only_the_part_of_an_lmpg_plan_its_guard_checked(tmp_path):
+    """The guard checks the policy's own plan over ``horizon_s`` only (beyond, most run over the limits), so the
+    reference a HIL drone gets ends there; a repair (an SQP solution) goes out whole, and so does any MPC plan.
+    The drone's sampler of the reference as received (onboard.protocol, float32 on the wire) against the
+    planner's (Plan.sample)."""
+    from groundstation.planner_node import reference_of
+    from onboard import protocol as P
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlayerState
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.epoch = 0
+    trainer._save(tmp_path / "checkpoint.pt")
+    game = trainer.game
+    track = game.tracks[0]
+    planner = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    rng = np.random.default_rng(3)
+    seen = {True: 0, False: 0}
+    for trial in range(80):
+        s = rng.uniform(0, track.length)
+        speed, acc = (0.3, 0.0) if trial % 2 else (2.6, 0.5)
+        players = tuple(PlayerState(track.position(si), speed * track.tangent(si) + rng.normal(scale=0.1, size=3),
+                                    rng.normal(scale=acc, size=3), float(si)) for si in (s, s + 1.5))
+        plan = planner.plan(Observation(0.0, 0, players, 0))
+        guarded = plan.extras["guarded"]
+        seen[guarded] += 1
+        ref = P.Reference.decode(reference_of(plan, 10**9, 0, 1).encode())
+        if guarded:
+            assert plan.checked_s is None and ref.knots == plan.horizon + 1
+        else:
+            assert plan.checked_s == pytest.approx(game.config.lmpg_guard.horizon_s)
+            assert ref.duration_s == pytest.approx(plan.checked_s)
+        for t in np.linspace(0.0, ref.duration_s, 23):
+            p, v, a, _ = ref.sample(t)
+            x = plan.sample(plan.t0 + t)
+            np.testing.assert_allclose(np.concatenate([p, v, a]), x[0:9], atol=2e-5 * (1 + np.abs(x[0:9]).max()))
+    assert min(seen.values()) >= 3, seen
 
 
 def test_a_missing_model_names_the_shipped_ones_and_the_command():

@@ -162,8 +162,12 @@ class LMPGPlanner:
                 return self._fallback(obs, start, problem)
             us, states, guarded = repaired.us, repaired.xs, True
             self.guarded += 1
+        # the guard checked the policy's own plan only over its horizon; beyond, it may run far over the limits
+        # (55 % of unrepaired plans do): a drone whose planner stalls must not fly on into that (a repair is an
+        # SQP solution over the whole horizon)
+        checked = None if guarded or not self.guard else self._guard_stages * self.model.dt
         plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
-                    extras={"guarded": guarded})
+                    extras={"guarded": guarded}, checked_s=checked)
         self.last = plan
         return plan
 
@@ -204,7 +208,7 @@ class LMPGPlanner:
         attacker = obs.ego_is_attacker
         result = self._repair.solve(obs.t, ego_state, p_opp, attacker=attacker,
                                     collision=attacker and prediction is not None, v_theta_opp=v_theta_opp,
-                                    us_guess=us)
+                                    us_guess=us, time_budget_s=self.config.lmpg_guard.repair_time_budget_s)
         return result
 
     def _fallback(self, obs: Observation, start: float, message: str) -> Plan:
@@ -212,7 +216,7 @@ class LMPGPlanner:
         if self.last is not None and obs.t < self.last.t_end:
             old = self.last
             return Plan(old.t0, old.dt, old.states, old.inputs, PlanStatus.FALLBACK, old.opponent, 0, elapsed,
-                        old.cost, message)
+                        old.cost, message, checked_s=old.checked_s)
         k = self.model.horizon
         x0 = initial_state(obs.players[obs.ego], self.track.tangent(obs.players[obs.ego].progress),
                            self.limits.v_theta_max)
