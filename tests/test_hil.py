@@ -254,9 +254,9 @@ def _default_sigint() -> None:   # in the child: a shell's background job may ha
     signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
-def _race_cli(out: Path, *extra: str) -> subprocess.Popen:
+def _race_cli(out: Path, *extra: str, players: tuple[str, str] = ("mpc_cvel", "mpc_sopt")) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "groundstation.cli", "race", "--world", "hil", "--players",
-                             "mpc_cvel", "mpc_sopt", "--laps", "1", "--out", str(out), "--quiet", *extra],
+                             *players, "--laps", "1", "--out", str(out), "--quiet", *extra],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True,
                             preexec_fn=_default_sigint)
 
@@ -292,6 +292,43 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"
     _check_recording(out / "race.mcap", result)
+
+
+def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
+    """``lmpg`` in its own process against ``mpc_cvel``: the race finishes with a verdict, the guard's repairs are
+    counted, and on the wire every reference of lmpg's drone is either a repair (the whole 2 s horizon) or the
+    0.5 s of the policy's own plan its guard checked; the MPC's go out whole."""
+    from groundstation.recording.reader import read_mcap
+    from planners.planner_config import load_planner_config
+
+    cfg = load_planner_config()
+    whole = cfg.model.horizon + 1
+    checked = round(cfg.lmpg_guard.horizon_s / cfg.model.dt_s) + 1
+    out = tmp_path / "race"
+    proc = _race_cli(out, players=("lmpg", "mpc_cvel"))
+    try:
+        _, stderr = proc.communicate(timeout=240)
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait()
+    assert proc.returncode == 0, stderr[-3000:]
+    result = json.loads((out / "result.json").read_text())
+    assert result["reason"] and any(e["kind"] == "finish" for e in result["events"])
+    lmpg = result["players"][0]
+    assert lmpg["planner"] == "lmpg" and 0 < lmpg["guarded"] <= lmpg["plans"]
+    rec = read_mcap(out / "race.mcap")
+    knots = {d: [P.Reference.decode(m.data).knots for m in rec.messages if m.topic == f"/race/{d}/reference"]
+             for d in ("d0", "d1")}
+    print(f"lmpg: {lmpg['statuses']}, guarded {lmpg['guarded']}; references sent: {knots['d0'].count(whole)} whole, "
+          f"{knots['d0'].count(checked)} cut to the checked part")
+    assert set(knots["d0"]) <= {whole, checked}, sorted(set(knots["d0"]))
+    # each repaired plan went out whole and each of the policy's own cut (a refused repair re-sends the last plan;
+    # the plan computed as the race finished is not sent)
+    assert knots["d0"].count(whole) >= lmpg["guarded"] - 1 > 0
+    assert knots["d0"].count(checked) >= lmpg["statuses"].get("ok", 0) - lmpg["guarded"] - 1
+    assert set(knots["d1"]) == {whole}
+    assert not _pids_mentioning(str(out)), "processes of the race are still running"
 
 
 def _replay(*args: str) -> subprocess.CompletedProcess:
