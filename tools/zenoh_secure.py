@@ -39,6 +39,7 @@ import datetime
 import ipaddress
 import json
 import os
+import re
 import secrets
 import sys
 from pathlib import Path
@@ -106,16 +107,30 @@ def access_control(drones: list[str]) -> dict:
             "policies": policies}
 
 
-def _peer_config_text() -> str:
-    """``configs/zenoh/peer.json5`` without its comments (JSON5 comments are ``//`` lines here)."""
-    return "\n".join(line for line in PEER_CONFIG.read_text().splitlines() if not line.lstrip().startswith("//"))
+def _peer_config() -> dict:
+    """``configs/zenoh/peer.json5`` as a dict. The file is JSON5 of a simple form (``//`` comment lines, bare
+    identifier keys, trailing commas), which is made JSON here rather than adding a JSON5 parser."""
+    text = "\n".join(line for line in PEER_CONFIG.read_text().splitlines() if not line.lstrip().startswith("//"))
+    text = re.sub(r'(?<=[{,\s])([A-Za-z_]\w*)\s*:', r'"\1":', text)
+    text = re.sub(r",(\s*[}\]])", r"\1", text)
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{PEER_CONFIG}: not of the simple JSON5 form this tool reads ({exc})") from exc
+
+
+def _merged(base: dict, extra: dict) -> dict:
+    out = dict(base)
+    for k, v in extra.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _config_text(header: str, sections: dict) -> str:
-    base = _peer_config_text().rstrip()
-    assert base.endswith("}"), "configs/zenoh/peer.json5 must be one JSON5 object"
-    extra = "".join(f"  {k}: {_json5(v, '  ')},\n" for k, v in sections.items())
-    return f"// {header} (tools/zenoh_secure.py)\n" + base[:-1].rstrip().rstrip(",") + ",\n" + extra + "}\n"
+    """The peer config with ``sections`` merged in (key by key: the peer config's ``transport`` options stay
+    beside the credentials' ``transport.auth`` or ``transport.link``; Zenoh refuses a key given twice)."""
+    config = _merged(_peer_config(), sections)
+    return f"// {header} (tools/zenoh_secure.py)\n" + _json5(config, "") + "\n"
 
 
 def _json5(value, indent: str) -> str:
