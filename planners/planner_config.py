@@ -82,8 +82,9 @@ class LMPGGuardSettings:
     """The ``lmpg`` speed guard (``planners.lmpg.planner``): a plan whose first ``horizon_s`` exceed the role's
     limit minus ``margin_mps``, or (attacker) come within R3's radius plus ``collision_margin_m`` of the predicted
     defender, or leave ``corridor_m`` around the centre line, is repaired by the MPC's SQP. Only the start of a
-    plan is ever flown (a new one replaces it every replanning period, delays included); a learned policy's error
-    grows along the horizon."""
+    plan is checked (a new one replaces it every replanning period, delays included; a learned policy's error
+    grows along the horizon), so an unrepaired plan says so (``Plan.checked_s``) and a HIL drone is sent only
+    that part."""
 
     enabled: bool
     margin_mps: float

@@ -302,3 +302,20 @@ def test_access_control_config_is_valid_zenoh():
     conf = zenoh.Config.from_json5(json.dumps({"access_control": acl}))
     assert json.loads(conf.get_json("access_control/default_permission")) == "deny"
     assert {s["id"] for s in acl["subjects"]} >= {"groundstation", "emulator", "d0", "planner-d1"}
+
+
+@pytest.mark.parametrize("tls", [False, True])
+def test_secure_configs_keep_the_peer_configs_transport_options(tmp_path, tls):
+    """The credentials go into ``transport`` (``auth`` or ``link.tls``) beside the peer config's own transport
+    options (low-latency, QoS off), read back by Zenoh's parser (which refuses a ``transport`` key given twice)."""
+    import zenoh
+
+    from onboard.protocol import ZENOH_CONFIG
+
+    peer = zenoh.Config.from_file(str(ZENOH_CONFIG))
+    for node, path in write_secure_configs(tmp_path / "zenoh", ["d0"], tls=tls).items():
+        conf = zenoh.Config.from_file(str(path))
+        assert conf.get_json("transport/unicast") == peer.get_json("transport/unicast"), node
+        assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+        key = "transport/link/tls/enable_mtls" if tls else "transport/auth/usrpwd/user"
+        assert json.loads(conf.get_json(key)) == (True if tls else node)
