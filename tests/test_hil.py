@@ -270,9 +270,9 @@ def _emulator_events(out: Path, kind: str) -> dict[str, list[float]]:
     return found
 
 
-def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
-    out = tmp_path / "race"
-    proc = _race_cli(out)
+def _finished_race(out: Path, **kwargs) -> tuple[dict, str]:
+    """Run ``_race_cli`` to its end (killed after 240 s): its result.json and stdout; it must exit 0."""
+    proc = _race_cli(out, **kwargs)
     try:
         stdout, stderr = proc.communicate(timeout=240)
     finally:
@@ -280,7 +280,12 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait()
     assert proc.returncode == 0, stderr[-3000:]
-    result = json.loads((out / "result.json").read_text())
+    return json.loads((out / "result.json").read_text()), stdout
+
+
+def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
+    out = tmp_path / "race"
+    result, stdout = _finished_race(out)
     assert result["world"] == "hil" and result["winner"] in (0, 1, None) and result["reason"]
     assert any(e["kind"] == "finish" for e in result["events"])
     hil = result["hil"]
@@ -305,15 +310,7 @@ def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     whole = cfg.model.horizon + 1
     checked = round(cfg.lmpg_guard.horizon_s / cfg.model.dt_s) + 1
     out = tmp_path / "race"
-    proc = _race_cli(out, players=("lmpg", "mpc_cvel"))
-    try:
-        _, stderr = proc.communicate(timeout=240)
-    finally:
-        if proc.poll() is None:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
-    assert proc.returncode == 0, stderr[-3000:]
-    result = json.loads((out / "result.json").read_text())
+    result, _ = _finished_race(out, players=("lmpg", "mpc_cvel"))
     assert result["reason"] and any(e["kind"] == "finish" for e in result["events"])
     lmpg = result["players"][0]
     assert lmpg["planner"] == "lmpg" and 0 < lmpg["guarded"] <= lmpg["plans"]
