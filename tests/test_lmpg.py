@@ -519,7 +519,8 @@ def test_the_guard_corridor_is_the_distance_to_the_centre_line():
 
 def test_the_ablation_variants_change_only_what_they_name():
     """tools/lmpg_ablation: ``lmpg_mix`` predicts with the other checkpoint's opponent network and plans with its
-    own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros."""
+    own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros;
+    ``lmpg_wide_prediction`` moves a predicted defender away from the centre line by the ramp it names."""
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.plan import Observation, PlayerState
     from planners.registry import PlannerContext, make_planner
@@ -549,3 +550,15 @@ def test_the_ablation_variants_change_only_what_they_name():
         *a, us_guess=us_guess, **k)
     cold._guard(Observation(0.0, 0, players, 0), ego, np.ones((shipped.model.horizon, 4)), None)
     assert len(seen) == 1 and not seen[0].any()
+    # lmpg_wide_prediction: a defender's predicted distance from the centre line grows by widen * k / K, along
+    # the same side; an attacker's prediction and the ego's strategy are the shipped model's
+    wide = make_planner("lmpg_wide_prediction", ctx)
+    base, pushed = shipped.predict(opp, ego, False), wide.predict(opp, ego, False)
+    k = shipped.model.horizon
+    centre = np.array([track.position(float(th)) for th in base[:, 9]])
+    grown = np.linalg.norm(pushed[:, 0:3] - centre, axis=1) - np.linalg.norm(base[:, 0:3] - centre, axis=1)
+    np.testing.assert_allclose(grown, wide.widen * np.arange(k + 1) / k, atol=1e-9)
+    np.testing.assert_array_equal(pushed[:, 3:], base[:, 3:])
+    assert wide.widen == 0.2
+    assert np.array_equal(wide.predict(opp, ego, True), shipped.predict(opp, ego, True))
+    assert np.allclose(wide.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))

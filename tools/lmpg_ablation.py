@@ -12,7 +12,10 @@ tournament or a race). The variants exist only in this process, so a tournament 
 * ``lmpg_mix``: the ego's network from ``--ego`` and the opponent network (the prediction) from ``--prediction``
   (checkpoint files; default the track's shipped model for both);
 * ``mpc_sopt_margin`` / ``mpc_cvel_margin``: the MPCs planning ``--margin`` m/s under the role's speed limit
-  (the guard's repair plans at the policy's training margin, ``configs/lmpg.yaml: speed_margin_mps``).
+  (the guard's repair plans at the policy's training margin, ``configs/lmpg.yaml: speed_margin_mps``);
+* ``lmpg_wide_prediction``: the ``--ego`` checkpoint (default the shipped model) with its prediction of a
+  defender pushed away from the centre line, by ``--widen`` m at the horizon's end (linearly from 0 at its
+  start): what the prediction matters for is the attacker's repair (its collision term).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from planners import registry
+from planners.dynamics import THETA
 from planners.lmpg.planner import LMPGPlanner, model_path
 from planners.mpc import ContouringMPC, constant_velocity_prediction
 
@@ -43,11 +47,32 @@ class CvelPredictionLMPG(LMPGPlanner):
         return constant_velocity_prediction(opp, self.model.dt * np.arange(1, self.model.horizon + 1))
 
 
+class WidePredictionLMPG(LMPGPlanner):
+    """The opponent network's prediction of a defender, each predicted position moved away from the centre-line
+    point at its progress, by ``widen`` m times the stage's share of the horizon."""
+
+    widen = 0.0
+
+    def predict(self, opp, ego, opp_attacks, opp_rows=None):
+        xs = super().predict(opp, ego, opp_attacks, opp_rows)
+        if xs is None or opp_attacks or self.widen == 0.0:
+            return xs
+        xs = xs.copy()
+        k = xs.shape[0] - 1
+        for i in range(1, k + 1):
+            off = xs[i, 0:3] - self.track.position(float(xs[i, THETA]))
+            dist = float(np.linalg.norm(off))
+            if dist > 1e-3:   # on the centre line: no side to push it to
+                xs[i, 0:3] += (self.widen * i / k / dist) * off
+        return xs
+
+
 def _checkpoint(path: str | None, ctx) -> Path:
     return Path(path) if path else model_path(f"lmpg_{ctx.track.name}")
 
 
-def register_variants(ego: str | None = None, prediction: str | None = None, margin: float = 0.5) -> None:
+def register_variants(ego: str | None = None, prediction: str | None = None, margin: float = 0.5,
+                      widen: float = 0.2) -> None:
     """Register the variants of the module docstring under their names."""
 
     def lmpg(cls, name):
@@ -68,6 +93,13 @@ def register_variants(ego: str | None = None, prediction: str | None = None, mar
             return ContouringMPC(ctx.track, ctx.rules, cfg, kind, ctx.timed)
         return make
 
+    def wide(ctx):
+        planner = WidePredictionLMPG(ctx.track, ctx.rules, ctx.config, _checkpoint(ego, ctx), "lmpg_wide_prediction",
+                                     timed=ctx.timed)
+        planner.widen = widen
+        return planner
+
+    registry.register("lmpg_wide_prediction", wide)
     registry.register("lmpg_cold_repair", lmpg(ColdRepairLMPG, "lmpg_cold_repair"))
     registry.register("lmpg_cvel_prediction", lmpg(CvelPredictionLMPG, "lmpg_cvel_prediction"))
     registry.register("lmpg_mix", mix)
@@ -83,15 +115,17 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cut = argv.index("--")
     parser = argparse.ArgumentParser(prog="lmpg_ablation", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ego", default=None, help="lmpg_mix: the ego network's checkpoint")
+    parser.add_argument("--ego", default=None, help="lmpg_mix, lmpg_wide_prediction: the ego network's checkpoint")
     parser.add_argument("--prediction", default=None, help="lmpg_mix: the opponent network's checkpoint")
     parser.add_argument("--margin", type=float, default=0.5, help="mpc_*_margin: speed margin, m/s (default 0.5)")
+    parser.add_argument("--widen", type=float, default=0.2,
+                        help="lmpg_wide_prediction: the defender's push at the horizon's end, m (default 0.2)")
     args = parser.parse_args(argv[:cut])
     command = argv[cut + 1:]
     if "tournament" in command and "--workers" in command and command[command.index("--workers") + 1] != "1":
         print("lmpg_ablation: the variants exist in this process only: use --workers 1", file=sys.stderr)
         return 2
-    register_variants(args.ego, args.prediction, args.margin)
+    register_variants(args.ego, args.prediction, args.margin, args.widen)
     from groundstation.cli import main as groundstation
 
     return groundstation(command)
