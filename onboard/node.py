@@ -83,6 +83,10 @@ class OnboardNode:
         self.pose_wake_ns: deque = deque(maxlen=_MAX_SAMPLES)
         self.kill_arrivals_ns: list[int] = []
         self.controls = 0
+        self.imu_samples = 0            # IMU samples handled, and loop iterations that read two or more at once
+        self.imu_merged_iterations = 0  # (the flight controller's frames arrived in a burst, or the loop stalled)
+        self._first_imu_ns: int | None = None
+        self._first_imu_samples = 0
         self._max_thrust = 4 * vehicle.thrust_max_n
         self.estimator_resets = 0
 
@@ -125,7 +129,11 @@ class OnboardNode:
             if imu:
                 if self._last_imu_control_ns is not None:
                     self.periods_ns.append(now - self._last_imu_control_ns)
+                else:
+                    self._first_imu_ns, self._first_imu_samples = now, len(imu)
                 self._last_imu_control_ns = now
+                self.imu_samples += len(imu)
+                self.imu_merged_iterations += len(imu) > 1
             if imu or triggered:
                 t0 = time.perf_counter_ns()
                 sent = self._control(now)
@@ -245,6 +253,14 @@ class OnboardNode:
         os.close(self._wake_r)
         os.close(self._wake_w)
 
+    def _imu_rate_hz(self) -> float | None:
+        """IMU samples handled per second of wall clock, between the first and the last loop iteration that read
+        one (the first iteration's samples start the span)."""
+        if self._first_imu_ns is None or self._last_imu_control_ns == self._first_imu_ns:
+            return None
+        span = (self._last_imu_control_ns - self._first_imu_ns) * 1e-9
+        return round((self.imu_samples - self._first_imu_samples) / span, 2)
+
     def metrics(self) -> dict:
         periods = np.asarray(self.periods_ns, dtype=float)
         nominal = 1e9 / self.cfg.loop.nominal_rate_hz
@@ -252,6 +268,11 @@ class OnboardNode:
             "drone": self.drone,
             "control_steps": self.controls,
             "loop_rate_hz": round(1e9 / float(np.mean(periods)), 2) if periods.size else None,
+            # every IMU sample is propagated and controlled on; the loop rate above counts the iterations, and one
+            # that reads two samples at once (a burst from the flight controller or a stall) counts once
+            "imu_rate_hz": self._imu_rate_hz(),
+            "imu_samples": self.imu_samples,
+            "imu_merged_iterations": self.imu_merged_iterations,
             "period_ms": _pct(periods),
             "period_jitter_ms": _pct(np.abs(periods - nominal)),
             "overruns": int(np.sum(periods > 2 * nominal)),     # control periods longer than two nominal ones

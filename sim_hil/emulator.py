@@ -262,6 +262,8 @@ class Emulator:
         pct = (lambda q: round(float(np.percentile(late, q)), 4)) if late.size else (lambda q: None)
         return {"ticks": self.ticks, "slips": self.slips, "tick_lateness_ms": {"p50": pct(50), "p99": pct(99),
                 "max": round(float(late.max()), 4) if late.size else None},
+                # ticks whose sensor frames went out more than one IMU period late: sent back to back with the next
+                "late_ticks": int(np.sum(late > self._period_ns * 1e-6)),
                 "pose_publish_delay_ms": _pct(self.pose_delay_ns),
                 "fault_rejected": dict(self._fault.rejected),
                 "commands": {d.spec.name: d.fc.commands_received for d in self.drones},

@@ -49,6 +49,7 @@ ROWS = (("loop period", "period_ms"), ("loop period jitter", "period_jitter_ms")
         ("mocap arrival-to-command", "mocap_arrival_to_command_ms"), ("  callback to loop", "mocap_arrival_to_loop_ms"),
         ("  EKF pose fusion", "pose_fusion_ms"),
         ("reference latency", "reference_latency_ms"), ("mocap-to-idle-process", "mocap_to_bench_process_ms"))
+_EMULATOR_FIGURES = ("ticks", "slips", "late_ticks", "tick_lateness_ms", "pose_publish_delay_ms")
 TARGETS = {"period_jitter_ms": ("p99", 1.0), "mocap_to_command_ms": ("p99", 2.0), "reference_latency_ms": ("p50", 0.3)}
 
 
@@ -56,7 +57,9 @@ def table(metrics: dict[str, dict]) -> str:
     """One block per onboard process: its loop rate and a p50/p90/p99/max row per figure (ms)."""
     lines = []
     for name, m in sorted(metrics.items()):
-        lines.append(f"{name}: loop rate {m.get('loop_rate_hz')} Hz over {m.get('control_steps')} control steps")
+        lines.append(f"{name}: loop rate {m.get('loop_rate_hz')} Hz over {m.get('control_steps')} control steps; IMU "
+                     f"samples handled {m.get('imu_rate_hz')} Hz ({m.get('imu_merged_iterations')} iterations read "
+                     f"two or more)")
         lines.append(f"  {'ms':<26}{'n':>8}{'p50':>9}{'p90':>9}{'p99':>9}{'max':>9}   target")
         for label, key in ROWS:
             row = m.get(key, {})
@@ -138,9 +141,7 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
     metrics["onboard-d0"]["mocap_to_bench_process_ms"] = _pct(pose_ages)
     emulator = json.loads((work / "emulator-metrics.json").read_text())
     return {"kind": "onboard", "seconds": seconds, "mocap_latency_s": mocap_latency_s, "speed_mps": speed,
-            "metrics": metrics, "cpu_percent": cpu, "emulator": {k: emulator[k] for k in ("ticks", "slips",
-                                                                                          "tick_lateness_ms",
-                                                                                          "pose_publish_delay_ms")}}
+            "metrics": metrics, "cpu_percent": cpu, "emulator": {k: emulator[k] for k in _EMULATOR_FIGURES}}
 
 
 def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_latency_s: float, work: Path,
@@ -164,7 +165,7 @@ def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_laten
             "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
             "solve_ms": {f"P{i} {pl.planner}": percentiles_ms(pl.solve_times_s)
                          for i, pl in enumerate(outcome.players)},
-            "emulator": {k: emulator[k] for k in ("ticks", "slips", "tick_lateness_ms", "pose_publish_delay_ms")}}
+            "emulator": {k: emulator[k] for k in _EMULATOR_FIGURES}}
 
 
 def with_mocap_phase(hil_config: str | None, phase_s: float | None, work: Path) -> tuple[str | None, float]:
