@@ -64,6 +64,14 @@ class DenseQP:
         self.changes = 0
         self.fallbacks = 0
 
+    def set_rows(self, c: np.ndarray) -> None:
+        """New general rows ``C`` of the same shape (a linearisation that moved); the working set is kept as the
+        next solve's warm start."""
+        if c.shape != self._c.shape:
+            raise ValueError(f"rows of shape {c.shape}, this QP has {self._c.shape}")
+        self._c[...] = c
+        self._a[self.n:] = c
+
     @staticmethod
     def _factor(h: np.ndarray) -> np.ndarray | None:
         """The Cholesky factor L (H = L L^T), or None if H is not positive definite."""
