@@ -208,6 +208,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             pl.statuses.update(m["statuses"])
             pl.messages.update(m["messages"])
             pl.guarded = int(m.get("guarded", 0))
+            pl.projected = int(m.get("projected", 0))
         logs.append(pl)
     outcome = RaceOutcome(setup, track, rules, result, log, logs, timings.get("race_s", 0.0), grid.attacker0)
     outcome.hil = {"world": options.world, "drones": drones, "crashes": crashes, "landed": landed,

@@ -74,6 +74,7 @@ def result_dict(outcome: RaceOutcome) -> dict:
                 "failure_messages": dict(log.messages),
                 "mean_iterations": round(float(np.mean(log.iterations)), 3) if log.iterations else None,
                 "guarded": log.guarded,
+                "projected": log.projected,
             }
             for log in outcome.players
         ],

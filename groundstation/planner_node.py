@@ -97,6 +97,7 @@ class PlannerNode:
         self.messages: Counter = Counter()
         self.published = 0
         self.guarded = 0
+        self.projected = 0
         self._seq = 0
         self._warm_up()
         self._token = session.liveliness().declare_token(P.alive_key(f"{self.ego}-planner"))
@@ -162,6 +163,7 @@ class PlannerNode:
             self.iterations.append(plan.iterations)
             self.statuses[plan.status.value] += 1
             self.guarded += bool(plan.extras.get("guarded", False))
+            self.projected += plan.extras.get("repair") == "projection"
             if plan.message and not plan.status.has_new_plan:
                 self.messages[plan.message] += 1
             if plan.status is not PlanStatus.FAILED and not self.stop.is_set():
@@ -179,7 +181,8 @@ class PlannerNode:
     def metrics(self) -> dict:
         return {"planner": self.planner.name, "drone": self.ego, "solve_times_s": self.solve_times,
                 "cpu_times_s": self.cpu_times, "iterations": self.iterations, "statuses": dict(self.statuses),
-                "messages": dict(self.messages), "published": self.published, "guarded": self.guarded}
+                "messages": dict(self.messages), "published": self.published, "guarded": self.guarded,
+                "projected": self.projected}
 
     def close(self) -> None:
         self._token.undeclare()

@@ -60,6 +60,7 @@ class PlayerLog:
     statuses: Counter = field(default_factory=Counter)
     messages: Counter = field(default_factory=Counter)
     guarded: int = 0          # plans a planner's guard repaired (lmpg: Plan.extras["guarded"])
+    projected: int = 0        # ... of which by projecting the policy's reference (Plan.extras["repair"])
 
     @property
     def failures(self) -> int:
@@ -221,6 +222,7 @@ def _run_race(setup: RaceSetup, on_tick, planner_config: PlannerConfig | None,
             log.iterations.append(plan.iterations)
             log.statuses[plan.status.value] += 1
             log.guarded += bool(plan.extras.get("guarded", False))
+            log.projected += plan.extras.get("repair") == "projection"
             if plan.message and not plan.status.has_new_plan:
                 log.messages[plan.message] += 1
             activation = quantise_up(t + setup.mode.activation_delay(i, cpu), dt)

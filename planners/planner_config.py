@@ -81,7 +81,9 @@ class Margins:
 class LMPGGuardSettings:
     """The ``lmpg`` speed guard (``planners.lmpg.planner``): a plan whose first ``horizon_s`` exceed the role's
     limit minus ``margin_mps``, or (attacker) come within R3's radius plus ``collision_margin_m`` of the predicted
-    defender, or leave ``corridor_m`` around the centre line, is repaired by the MPC's SQP. Only the start of a
+    defender, or leave ``corridor_m`` around the centre line, is repaired: first by projecting the network's
+    reference onto those rules (``projection_iterations`` linearisations, ``planners.lmpg.safety_projection``),
+    where that does not pass the check by the MPC's SQP. Only the start of a
     plan is checked (a new one replaces it every replanning period, delays included; a learned policy's error
     grows along the horizon), so an unrepaired plan says so (``Plan.checked_s``) and a HIL drone is sent only
     that part."""
@@ -92,6 +94,8 @@ class LMPGGuardSettings:
     corridor_m: float
     horizon_s: float
     repair_time_budget_s: float   # the repair's SQP wall-clock budget (an unconverged, still unsafe one is refused)
+    projection_iterations: int    # linearisations of the projection tried before the SQP (0: SQP only)
+    projection_corridor_m: float  # the projection keeps the plan within this of the centre line (0: no rows)
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
@@ -99,6 +103,8 @@ class LMPGGuardSettings:
         require(self.repair_time_budget_s > 0, "repair_time_budget_s", "must be positive")
         require(self.collision_margin_m >= 0, "collision_margin_m", "must be >= 0")
         require(self.corridor_m >= 0, "corridor_m", "must be >= 0 (0: no corridor check)")
+        require(self.projection_iterations >= 0, "projection_iterations", "must be >= 0 (0: the SQP repairs)")
+        require(self.projection_corridor_m >= 0, "projection_corridor_m", "must be >= 0 (0: no corridor rows)")
 
 
 @dataclass(frozen=True)

@@ -368,6 +368,48 @@ def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_pat
     assert tested >= 5 and guarded.guarded == tested
 
 
+def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path):
+    """With ``projection_iterations`` set, a plan the guard refuses is first projected (the network's reference
+    onto the rules, ``planners.lmpg.safety_projection``): what goes out passes the guard's check, keeps the
+    network's ``dv_theta`` and is marked checked over the guard's horizon only; plans the projection cannot
+    repair go to the SQP as before."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlanStatus, PlayerState
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.epoch = 0
+    trainer._save(tmp_path / "checkpoint.pt")
+    game = trainer.game
+    track = game.tracks[0]
+    guard = replace(game.config.lmpg_guard, projection_iterations=4, projection_corridor_m=0.4)
+    planner = LMPGPlanner(track, game.rules, replace(game.config, lmpg_guard=guard), tmp_path / "checkpoint.pt",
+                          timed=False)
+    bare = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", guard=False, timed=False)
+    rng = np.random.default_rng(11)
+    repairs = {"projection": 0, "sqp": 0}
+    for trial in range(160):
+        s = rng.uniform(0, track.length)
+        players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si) + rng.normal(scale=0.1, size=3),
+                                    rng.normal(scale=0.5, size=3), float(si)) for si in (s, s + 1.5))
+        obs = Observation(0.0, trial % 2, players, 0)
+        plan = planner.plan(obs)
+        if plan.status is not PlanStatus.OK:
+            continue
+        if plan.extras["repair"] != "sqp":      # (a converged SQP repair is flown as the MPC would fly it)
+            assert planner._unsafe(obs, plan.states, plan.opponent) == ""
+        if not plan.extras["guarded"]:
+            continue
+        repairs[plan.extras["repair"]] += 1
+        if plan.extras["repair"] == "projection":
+            assert plan.checked_s == pytest.approx(guard.horizon_s)
+            np.testing.assert_allclose(plan.inputs[:, 3], bare.plan(obs).inputs[:, 3])   # dv_theta: the layer's
+            np.testing.assert_allclose(plan.states, planner.model.rollout(plan.states[0], plan.inputs), atol=1e-9)
+    assert repairs["projection"] >= 5 and repairs["sqp"] >= 5, repairs
+    assert planner.projected == repairs["projection"] and planner.guarded == sum(repairs.values())
+
+
 def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(tmp_path):
     """On a starved machine the guard's SQP stops at its wall-clock budget after one iteration, with a plan
     barely changed from the policy's (HIL races on this 2-core machine flew such plans into R6). Such a repair,

@@ -32,6 +32,7 @@ from planners.dynamics import NU
 from planners.lmpg.encoding import ObservationSpec, encode_one, lookahead_rows
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
+from planners.lmpg.safety_projection import SafetyProjection
 from planners.mpc import SinglePlayerProblem
 from planners.plan import Observation, Plan, PlanStatus, initial_state
 from planners.planner_config import PlannerConfig
@@ -99,19 +100,28 @@ class LMPGPlanner:
         if trained_margin is not None:
             repair_cfg = replace(repair_cfg, margins=replace(repair_cfg.margins, speed_mps=float(trained_margin)))
         self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if self.guard else None
+        self._repair_config = repair_cfg
+        iterations = config.lmpg_guard.projection_iterations
+        self._projection = SafetyProjection(self.model, self.limits, self._guard_stages, iterations) \
+            if self.guard and iterations > 0 else None
         self.guarded = 0
+        self.projected = 0          # guarded plans repaired by the projection (the rest by the SQP)
         self.guard_rejections = 0   # repairs that failed, or stopped unconverged and still unsafe: previous plan
         self.last: Plan | None = None
 
     def reset(self) -> None:
         self.last = None
 
+    def reference(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool,
+                  rows: np.ndarray | None = None) -> np.ndarray:
+        """Network ``slot``'s reference inputs ``u_hat`` (K, 4) for the ego state against the opponent state
+        (planner-model states); ``rows``: the ego's ``lookahead_rows``, if known."""
+        return self._mlps[slot](encode_one(self.track, ego, opp, attacker, self.observation, rows))
+
     def strategy(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool,
                  rows: np.ndarray | None = None) -> np.ndarray | None:
-        """Inputs (K, 4) of network ``slot`` for the ego state against the opponent state (planner-model states);
-        ``rows``: the ego's ``lookahead_rows``, if known."""
-        obs = encode_one(self.track, ego, opp, attacker, self.observation, rows)
-        return self._project[slot](self._mlps[slot](obs), ego, self.relax)
+        """Inputs (K, 4) of network ``slot``: its reference projected onto the actuation limits (the layer)."""
+        return self._project[slot](self.reference(slot, ego, opp, attacker, rows), ego, self.relax)
 
     def predict(self, opp: np.ndarray, ego: np.ndarray, opp_attacks: bool,
                 opp_rows: np.ndarray | None = None) -> np.ndarray | None:
@@ -135,7 +145,8 @@ class LMPGPlanner:
         if opp_index is not None:
             opp_state, opp_rows = self._state(obs.players[opp_index])
         try:
-            us = self.strategy(0, ego_state, opp_state, obs.ego_is_attacker, ego_rows)
+            u_hat = self.reference(0, ego_state, opp_state, obs.ego_is_attacker, ego_rows)
+            us = self._project[0](u_hat, ego_state, self.relax)
             prediction = None
             if opp_state is not None:
                 prediction = self.predict(opp_state, ego_state, obs.attacker == opp_index, opp_rows)
@@ -144,8 +155,18 @@ class LMPGPlanner:
         if us is None:
             return self._fallback(obs, start, "the trajectory QP failed")
         states = self.model.rollout(ego_state, us)
-        guarded = False
+        guarded, repair = False, ""
         if self.guard and self._unsafe(obs, states, prediction):
+            projected = self._project_safely(obs, ego_state, u_hat, us, prediction)
+            if projected is not None:
+                self.guarded += 1
+                self.projected += 1
+                plan = Plan(obs.t, self.model.dt, self.model.rollout(ego_state, projected), projected,
+                            PlanStatus.OK, prediction, 1, time.perf_counter() - start,
+                            extras={"guarded": True, "repair": "projection"},
+                            checked_s=self._guard_stages * self.model.dt)
+                self.last = plan
+                return plan
             repaired = self._guard(obs, ego_state, us, prediction)
             problem = ""
             if not repaired.status.has_new_plan:
@@ -160,14 +181,14 @@ class LMPGPlanner:
             if problem:
                 self.guard_rejections += 1
                 return self._fallback(obs, start, problem)
-            us, states, guarded = repaired.us, repaired.xs, True
+            us, states, guarded, repair = repaired.us, repaired.xs, True, "sqp"
             self.guarded += 1
         # the guard checked the policy's own plan only over its horizon; beyond, it may run far over the limits
         # (55 % of unrepaired plans do): a drone whose planner stalls must not fly on into that (a repair is an
         # SQP solution over the whole horizon)
         checked = None if guarded or not self.guard else self._guard_stages * self.model.dt
         plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
-                    extras={"guarded": guarded}, checked_s=checked)
+                    extras={"guarded": guarded, "repair": repair}, checked_s=checked)
         self.last = plan
         return plan
 
@@ -197,6 +218,32 @@ class LMPGPlanner:
             if np.linalg.norm(p - self.track.position(s)) > self.guard_corridor:
                 return True
         return False
+
+    def _project_safely(self, obs: Observation, ego_state: np.ndarray, u_hat: np.ndarray, us: np.ndarray,
+                        prediction: np.ndarray | None) -> np.ndarray | None:
+        """The network's reference projected onto the guard's rules (``SafetyProjection``), or None (no projection
+        configured, or none that passes the guard). It projects to the speed and distance the MPC plans with
+        (its margins, tighter than the guard's): the slack absorbs the linearisation's error."""
+        if self._projection is None:
+            return None
+        attacker = obs.ego_is_attacker
+        defender = prediction[:, 0:3] if attacker and prediction is not None else None
+        cfg = self._repair_config
+        return self._projection(ego_state, u_hat, us, cfg.planned_speed(self.rules, attacker), defender,
+                                cfg.planned_collision_radius(self.rules),
+                                lambda xs: not self._unsafe(obs, xs, prediction),
+                                lambda p: self._centre(p, obs.players[obs.ego].progress),
+                                self.config.lmpg_guard.projection_corridor_m)
+
+    def _centre(self, positions: np.ndarray, progress: float) -> tuple[np.ndarray, np.ndarray]:
+        """The centre-line points nearest to ``positions`` (n, 3), in order from ``progress``, and their unit
+        tangents."""
+        s, points, tangents = progress, [], []
+        for p in positions:
+            s = self.track.project(p, s)
+            points.append(self.track.position(s))
+            tangents.append(self.track.tangent(s))
+        return np.array(points), np.array(tangents)
 
     def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
         """The SQP's answer to this step's problem from the policy's strategy (any status)."""
