@@ -34,17 +34,32 @@ from sim_hil.execution import ExecutionMode  # noqa: E402
 from tools.bench_planners import observations, solve_sequence, summarise  # noqa: E402
 
 
-def register_unguarded(name: str) -> None:
-    """``lmpg_unguarded``: the same checkpoint with the speed guard off (the bare policy's latency)."""
+def register_variants(name: str, projection_iterations: int) -> list[str]:
+    """``lmpg_unguarded``: the same checkpoint with the speed guard off (the bare policy's latency), and, with
+    ``projection_iterations`` > 0, ``lmpg_projected``: its guard repairing by the projection first
+    (``lmpg_guard.projection_iterations``). Returns the names registered."""
+    from dataclasses import replace
+
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.registry import register
 
-    def factory(ctx):
+    def checkpoint(ctx) -> Path:
         base, _, path = name.partition("@")
-        checkpoint = Path(path) if path else model_path("lmpg_gen" if base == "lmpg_gen" else f"lmpg_{ctx.track.name}")
-        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, checkpoint, "lmpg_unguarded", guard=False)
+        return Path(path) if path else model_path("lmpg_gen" if base == "lmpg_gen" else f"lmpg_{ctx.track.name}")
 
-    register("lmpg_unguarded", factory)
+    def unguarded(ctx):
+        return LMPGPlanner(ctx.track, ctx.rules, ctx.config, checkpoint(ctx), "lmpg_unguarded", guard=False)
+
+    def projected(ctx):
+        guard = replace(ctx.config.lmpg_guard, projection_iterations=projection_iterations)
+        return LMPGPlanner(ctx.track, ctx.rules, replace(ctx.config, lmpg_guard=guard), checkpoint(ctx),
+                           "lmpg_projected")
+
+    register("lmpg_unguarded", unguarded)
+    if projection_iterations <= 0:
+        return ["lmpg_unguarded"]
+    register("lmpg_projected", projected)
+    return ["lmpg_unguarded", "lmpg_projected"]
 
 
 def bench_training(track: str, seconds: float) -> dict:
@@ -83,6 +98,8 @@ def main(argv=None) -> int:
     parser.add_argument("--stride", type=int, default=5, help="every N-th world step (5 = every 50 ms)")
     parser.add_argument("--lmpg", default="lmpg", help="the LMPG planner: lmpg, lmpg_gen or lmpg@CHECKPOINT")
     parser.add_argument("--planners", nargs="+", default=["mpc_cvel", "mpg"], help="the others")
+    parser.add_argument("--projection-iterations", type=int, default=4,
+                        help="lmpg_projected: the guard's projection first, this many linearisations (0: not run)")
     parser.add_argument("--train-seconds", type=float, default=30.0, help="throughput measurement (0: skip)")
     parser.add_argument("--out", help="write the tables as JSON here")
     args = parser.parse_args(argv)
@@ -94,8 +111,7 @@ def main(argv=None) -> int:
                                      args.seed, laps=args.laps))
         obs_seq = observations(outcome.log, args.stride)
         ctx = PlannerContext(outcome.track, load_rules(args.speed), cfg, timed=True)
-        register_unguarded(args.lmpg)
-        names = [args.lmpg, "lmpg_unguarded", *args.planners]
+        names = [args.lmpg, *register_variants(args.lmpg, args.projection_iterations), *args.planners]
         rows = [summarise(name, solve_sequence(name, ctx, obs_seq, 2)) for name in names]
         training = bench_training(args.track, args.train_seconds) if args.train_seconds > 0 else None
     base = next((r for r in rows if r["planner"] == "mpc_cvel"), None)
