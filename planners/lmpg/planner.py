@@ -17,6 +17,9 @@ race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to 
 that fails, or stops unconverged (the SQP's wall-clock budget on a loaded machine) while the plan still breaks
 one of the guard's conditions, is not flown: the planner keeps its previous plan (``FALLBACK``, counted in
 ``guard_rejections``), as the MPCs do when their solve fails. A converged repair is flown as the MPC would fly it.
+With ``lmpg_guard.projection_iterations`` > 0 the guard first projects the network's reference onto the rules it
+checks (``planners.lmpg.safety_projection``: the layer's QP with R6, R3 and a corridor added, linearised), and
+only what that cannot repair goes to the SQP (``Plan.extras["repair"]``: "projection" or "sqp").
 """
 
 from __future__ import annotations
@@ -159,34 +162,30 @@ class LMPGPlanner:
         if self.guard and self._unsafe(obs, states, prediction):
             projected = self._project_safely(obs, ego_state, u_hat, us, prediction)
             if projected is not None:
-                self.guarded += 1
+                us, states, repair = projected, self.model.rollout(ego_state, projected), "projection"
                 self.projected += 1
-                plan = Plan(obs.t, self.model.dt, self.model.rollout(ego_state, projected), projected,
-                            PlanStatus.OK, prediction, 1, time.perf_counter() - start,
-                            extras={"guarded": True, "repair": "projection"},
-                            checked_s=self._guard_stages * self.model.dt)
-                self.last = plan
-                return plan
-            repaired = self._guard(obs, ego_state, us, prediction)
-            problem = ""
-            if not repaired.status.has_new_plan:
-                problem = f"the guard's repair failed: {repaired.message}"
-            elif repaired.status is not PlanStatus.OK:
-                # an SQP stopped early (its wall-clock budget on a loaded machine: one iteration) can return the
-                # policy's plan almost unchanged; a converged repair is flown as the MPC would fly it
-                unsafe = self._unsafe(obs, repaired.xs, prediction)
-                if unsafe:
-                    problem = (f"the guard's repair stopped unconverged ({repaired.status.value}, "
-                               f"{repaired.iterations} iterations) and is still unsafe: {unsafe}")
-            if problem:
-                self.guard_rejections += 1
-                return self._fallback(obs, start, problem)
-            us, states, guarded, repair = repaired.us, repaired.xs, True, "sqp"
+            else:
+                repaired = self._guard(obs, ego_state, us, prediction)
+                problem = ""
+                if not repaired.status.has_new_plan:
+                    problem = f"the guard's repair failed: {repaired.message}"
+                elif repaired.status is not PlanStatus.OK:
+                    # an SQP stopped early (its wall-clock budget on a loaded machine: one iteration) can return
+                    # the policy's plan almost unchanged; a converged repair is flown as the MPC would fly it
+                    unsafe = self._unsafe(obs, repaired.xs, prediction)
+                    if unsafe:
+                        problem = (f"the guard's repair stopped unconverged ({repaired.status.value}, "
+                                   f"{repaired.iterations} iterations) and is still unsafe: {unsafe}")
+                if problem:
+                    self.guard_rejections += 1
+                    return self._fallback(obs, start, problem)
+                us, states, repair = repaired.us, repaired.xs, "sqp"
+            guarded = True
             self.guarded += 1
-        # the guard checked the policy's own plan only over its horizon; beyond, it may run far over the limits
-        # (55 % of unrepaired plans do): a drone whose planner stalls must not fly on into that (a repair is an
-        # SQP solution over the whole horizon)
-        checked = None if guarded or not self.guard else self._guard_stages * self.model.dt
+        # the guard checked the policy's plan (projected or not) only over its horizon; beyond, it may run far
+        # over the limits (55 % of unrepaired plans do): a drone whose planner stalls must not fly on into that
+        # (an SQP repair is a solution over the whole horizon)
+        checked = None if repair == "sqp" or not self.guard else self._guard_stages * self.model.dt
         plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
                     extras={"guarded": guarded, "repair": repair}, checked_s=checked)
         self.last = plan
