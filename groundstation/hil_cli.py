@@ -80,6 +80,10 @@ def race_hil(args, setup, out: Path, fail) -> int:
     hil = outcome.hil
     cpu = ", ".join(f"{k} {v}%" for k, v in hil["cpu_percent"].items() if v is not None)
     print(f"CPU per process during the race (100% = one core): {cpu}")
+    shares = hil.get("planner_cpu_share", {})
+    if shares:
+        print("Planners' CPU time / wall time while solving (100% = never waiting for a core; the emulator and "
+              "onboard processes run at real-time priority): " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
     for name, m in sorted(hil["metrics"].items()):
         if name.startswith("onboard-"):
             print(f"{name}: loop {m.get('loop_rate_hz')} Hz, period jitter p99 {m['period_jitter_ms'].get('p99')} ms, "

@@ -213,7 +213,8 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     outcome = RaceOutcome(setup, track, rules, result, log, logs, timings.get("race_s", 0.0), grid.attacker0)
     outcome.hil = {"world": options.world, "drones": drones, "crashes": crashes, "landed": landed,
                    "cpu_percent": cpu, "exit_codes": codes, "timings_s": dict(timings),
-                   "metrics": _read_metrics(out, drones), "planners_started": planners}
+                   "metrics": _read_metrics(out, drones), "planners_started": planners,
+                   "planner_cpu_share": planner_cpu_shares(logs)}
     if recorder is not None:
         # what recording cost the judging thread (the sample hook, wall s) and what the tap recorded
         hook_s = getattr(recorder, "busy_s", 0.0) - busy0
@@ -221,6 +222,18 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
                                     "wire_messages": tap.count}
         recorder.finish(outcome)
     return outcome
+
+
+def planner_cpu_shares(players: list[PlayerLog]) -> dict[str, float]:
+    """Per player (``P<i> <planner>``): its planner's CPU time over its wall time, summed over its solves (1: it
+    never waited for a core). A HIL planner shares the machine with the emulator and the onboard processes, which
+    run at real-time priority: on 2 cores it gets 0.2-0.4."""
+    out = {}
+    for i, pl in enumerate(players):
+        wall = float(sum(pl.solve_times_s))
+        if wall > 0:
+            out[f"P{i} {pl.planner}"] = round(float(sum(pl.cpu_times_s)) / wall, 3)
+    return out
 
 
 #: The referee node's judging rate (Hz), also the recording's sample period.

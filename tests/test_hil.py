@@ -293,6 +293,10 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     assert set(hil["cpu_percent"]) == {"emulator", "onboard-d0", "onboard-d1", "planner-d0", "planner-d1",
                                        "groundstation"}
     assert all(p["plans"] > 0 for p in result["players"])
+    # a single-threaded solve's CPU time is at most its wall time
+    shares = hil["planner_cpu_share"]
+    assert set(shares) == {f"P{i} {p['planner']}" for i, p in enumerate(result["players"])}
+    assert all(0.0 < v <= 1.02 for v in shares.values()), shares   # (the two clocks are read in turn)
     assert ("Winner" in stdout) or ("Draw" in stdout)
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"
