@@ -29,15 +29,19 @@ def _state(v, a=(0.0, 0.0, 0.0)):
     return x0
 
 
+def _tools(setup, seed: int, iterations: int):
+    """The model, limits, a seeded generator, the layer's projector and a projection of ``iterations``."""
+    model, limits = setup
+    return (model, limits, np.random.default_rng(seed), ChannelProjector(limits, DT, K),
+            SafetyProjection(model, limits, G, iterations=iterations))
+
+
 def _speeds(xs):
     return np.linalg.norm(xs[1:1 + G, 3:6], axis=1)
 
 
 def test_where_no_rule_binds_it_is_the_layers_projection(setup):
-    model, limits = setup
-    rng = np.random.default_rng(0)
-    layer = ChannelProjector(limits, DT, K)
-    proj = SafetyProjection(model, limits, G, iterations=1)
+    _, _, rng, layer, proj = _tools(setup, 0, 1)
     for _ in range(10):
         x0 = _state(rng.normal(scale=0.5, size=3), rng.normal(scale=2.0, size=3))
         u_hat = rng.normal(scale=20.0, size=(K, 4))
@@ -88,10 +92,7 @@ def _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, v_max, defender, ra
 
 
 def test_one_linearisation_matches_proxsuite_on_the_qp_built_from_rollouts(setup):
-    model, limits = setup
-    rng = np.random.default_rng(1)
-    layer = ChannelProjector(limits, DT, K)
-    proj = SafetyProjection(model, limits, G, iterations=1)
+    model, limits, rng, layer, proj = _tools(setup, 1, 1)
     for trial in range(6):
         x0 = _state([2.7, 0.3, 0.0], rng.normal(scale=1.0, size=3))
         u_hat = rng.normal(scale=10.0, size=(K, 4))
@@ -108,10 +109,7 @@ def test_one_linearisation_matches_proxsuite_on_the_qp_built_from_rollouts(setup
 
 
 def test_what_it_returns_meets_the_limits_and_the_rules(setup):
-    model, limits = setup
-    rng = np.random.default_rng(2)
-    layer = ChannelProjector(limits, DT, K)
-    proj = SafetyProjection(model, limits, G, iterations=8)
+    model, limits, rng, layer, proj = _tools(setup, 2, 8)
     v_max, radius = 2.75, 0.5
     returned = 0
     for trial in range(20):
@@ -149,10 +147,7 @@ def _reachable_only(x0, xs, limits):
 
 
 def test_the_corridor_rows_keep_the_plan_near_the_centre_line(setup):
-    model, limits = setup
-    rng = np.random.default_rng(3)
-    layer = ChannelProjector(limits, DT, K)
-    proj = SafetyProjection(model, limits, G, iterations=4)
+    model, _, rng, layer, proj = _tools(setup, 3, 4)
 
     def centre(p):          # the centre line is the x axis at height 1
         return np.column_stack([p[:, 0], np.zeros(len(p)), np.ones(len(p))]), np.tile([1.0, 0.0, 0.0], (len(p), 1))
