@@ -211,12 +211,8 @@ class LMPGPlanner:
         (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
         if self.guard_corridor <= 0:
             return False
-        s = progress
-        for p in positions:
-            s = self.track.project(p, s)
-            if np.linalg.norm(p - self.track.position(s)) > self.guard_corridor:
-                return True
-        return False
+        points, _ = self._centre(positions, progress)
+        return bool(np.any(np.linalg.norm(positions - points, axis=1) > self.guard_corridor))
 
     def _project_safely(self, obs: Observation, ego_state: np.ndarray, u_hat: np.ndarray, us: np.ndarray,
                         prediction: np.ndarray | None) -> np.ndarray | None:
