@@ -117,6 +117,8 @@ def build_parser() -> argparse.ArgumentParser:
     tour.add_argument("--starts", type=int, default=20, help="sampled starts per track (two races each)")
     tour.add_argument("--laps", type=int, default=None, help="laps per race (default: the rules')")
     tour.add_argument("--seed", type=int, default=0, help="seed of the first start (start k uses seed + k)")
+    tour.add_argument("--planner-config", default=None,
+                      help="planner settings file for every race (default configs/planner.yaml): an ablation")
     tour.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="processes (default: all cores)")
     tour.add_argument("--backend", choices=["local", "dask"], default="local",
                       help="local process pool, or Dask distributed (a 127.0.0.1 cluster, or --address)")
@@ -151,6 +153,8 @@ def _report(args) -> int:
 def _tournament(args) -> int:
     from groundstation.outputs import write_json_atomic
     from groundstation.tournament import plan_tournament, run_tournament, summary_dict, summary_table
+    from planners.config import ConfigError
+    from planners.planner_config import load_planner_config
     from planners.registry import is_planner_name, planner_names
     from planners.rules import load_rules
     from planners.track import load_track
@@ -172,11 +176,13 @@ def _tournament(args) -> int:
             if any(len(d) != 2 for d in delays):
                 return fail("--delays expects pairs A,B (seconds)")
         tasks = plan_tournament(args.players, args.tracks, args.speed, args.mode, args.starts, args.seed, args.laps,
-                                delays, args.compute_scale)
+                                delays, args.compute_scale, args.planner_config)
         for track in set(args.tracks):
             load_track(track)
         load_rules(args.speed)
-    except (ValueError, KeyError, FileNotFoundError) as exc:
+        if args.planner_config is not None:
+            load_planner_config(args.planner_config)     # a bad file fails here, not in every worker
+    except (ValueError, KeyError, FileNotFoundError, ConfigError) as exc:
         return fail(str(exc))
     if args.address and args.backend != "dask":
         return fail("--address needs --backend dask")

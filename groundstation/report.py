@@ -75,6 +75,8 @@ def write_report(folder: Path | str, claims_file: Path | str | None = None, titl
              f"{sorted({t['track'] for t in tasks})}; modes {sorted({t['mode'] for t in tasks})}; speeds "
              f"{sorted({t['speed'] for t in tasks})}; {max(t['start'] for t in tasks) + 1} starts per track, each "
              "raced twice with roles and positions swapped.", ""]
+    configs_used = sorted({t.get("planner_config") or "configs/planner.yaml" for t in tasks})
+    lines += [f"Planner settings: {', '.join(f'`{c}`' for c in configs_used)}.", ""]
     if claims_file:
         claims = yaml.safe_load(Path(claims_file).read_text()) or []
         lines += ["## The paper's claims and our figures", "", *claims_table(rows, claims), ""]

@@ -48,10 +48,14 @@ class RaceTask:
     delays_s: tuple[float, float] = (0.0, 0.0)
     compute_scale: float = 1.0
     laps: int | None = None
+    planner_config: str | None = None     # absolute path of a planner settings file; None: configs/planner.yaml
 
     @property
     def key(self) -> str:
-        return json.dumps(asdict(self), sort_keys=True, separators=(",", ":"))
+        fields = asdict(self)
+        if fields["planner_config"] is None:    # the keys of the tournaments run before the field existed
+            del fields["planner_config"]
+        return json.dumps(fields, sort_keys=True, separators=(",", ":"))
 
     def setup(self):
         from groundstation.race import RaceSetup
@@ -59,15 +63,16 @@ class RaceTask:
 
         mode = ExecutionMode(self.mode, tuple(self.delays_s), self.compute_scale)
         return RaceSetup(tuple(self.players), self.track, self.speed, mode, seed=self.seed, swap=self.swap,
-                         laps=self.laps)
+                         laps=self.laps, planner_config=self.planner_config)
 
 
 def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = "high", mode: str = "sync",
                     starts: int = 20, seed: int = 0, laps: int | None = None,
-                    delays: Iterable[tuple[float, float]] = ((0.0, 0.0),), compute_scale: float = 1.0
-                    ) -> list[RaceTask]:
+                    delays: Iterable[tuple[float, float]] = ((0.0, 0.0),), compute_scale: float = 1.0,
+                    planner_config: str | Path | None = None) -> list[RaceTask]:
     """Round robin over all pairs of ``players`` (in the given order), every track, ``starts`` starts, both role
-    assignments, and each ``delays`` pair (the delay sweep; ignored outside delay mode)."""
+    assignments, and each ``delays`` pair (the delay sweep; ignored outside delay mode); every planner with the
+    settings of ``planner_config`` (a file; default configs/planner.yaml)."""
     players = list(players)
     if len(players) < 2:
         raise ValueError("a tournament needs at least two players")
@@ -76,6 +81,7 @@ def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = 
     if starts < 1:
         raise ValueError("starts must be >= 1")
     delay_list = [tuple(float(x) for x in d) for d in delays] if mode == "delay" else [(0.0, 0.0)]
+    config = str(Path(planner_config).resolve()) if planner_config is not None else None
     tasks = []
     for a, b in itertools.combinations(players, 2):
         for track in tracks:
@@ -83,7 +89,7 @@ def plan_tournament(players: Iterable[str], tracks: Iterable[str], speed: str = 
                 for start in range(starts):
                     for swap in (False, True):
                         tasks.append(RaceTask((a, b), track, speed, mode, start, swap, seed + start, delay,
-                                              compute_scale, laps))
+                                              compute_scale, laps, config))
     return tasks
 
 

@@ -206,6 +206,39 @@ def test_results_file_appends_whole_lines(tmp_path):
     assert set(load_results(tmp_path)) == {"a", "b"}
 
 
+def test_a_planner_config_file_reaches_every_race(local_run, tmp_path):
+    """``--planner-config``: every race plans with that file (here both MPCs 1 m/s under the speed limits instead
+    of 0.25, so each race's lap takes longer than the same race's with the default file) and the tasks' keys name
+    it; without it the keys have the fields they had before the option (old folders resume); a bad file fails
+    before any race, naming the file and the field, exit code 2."""
+    import yaml
+
+    from configs import CONFIG_DIR
+
+    _, rows = local_run
+    default = {r["key"]: r for r in rows}
+    assert all("planner_config" not in json.loads(k) for k in default)
+    slow = yaml.safe_load((CONFIG_DIR / "planner.yaml").read_text())
+    slow["margins"]["speed_mps"] = 1.0
+    path = tmp_path / "slow.yaml"
+    path.write_text(yaml.safe_dump(slow))
+    tasks = plan_tournament(PLAYERS, ["lemniscate"], "high", "sync", starts=2, seed=5, laps=1, planner_config=path)
+    assert all(json.loads(t.key)["planner_config"] == str(path.resolve()) for t in tasks)
+    slow_rows = run_tournament(tasks, tmp_path / "slow", workers=1, progress=False)
+    for task, row in zip(_tasks(), slow_rows, strict=True):
+        assert row["duration"] > default[task.key]["duration"], (row["duration"], default[task.key]["duration"])
+    slow["margins"]["speed_mps"] = -1.0
+    path.write_text(yaml.safe_dump(slow))
+    proc = subprocess.run([sys.executable, "-m", "groundstation.cli", "tournament", "--players", *PLAYERS,
+                           "--starts", "1", "--laps", "1", "--planner-config", str(path), "--out",
+                           str(tmp_path / "bad")], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2 and str(path) in proc.stderr and "speed_mps" in proc.stderr, proc.stderr
+    assert not (tmp_path / "bad" / RACES_FILE).exists()
+    from groundstation.report import write_report
+
+    assert f"Planner settings: `{path.resolve()}`." in write_report(tmp_path / "slow").read_text()
+
+
 def test_every_race_records_the_machine_load(local_run):
     _, rows = local_run
     assert rows and all(isinstance(r["machine_load_1min"], float) and r["machine_load_1min"] >= 0 for r in rows)
@@ -227,6 +260,7 @@ def test_the_report_has_its_tables_and_plots(local_run, tmp_path):
     report = write_report(copy, claims).read_text()
     wins = sum(1 for r in rows if r["winner"] == 0)
     assert f"({wins}/4," in report and "| mpc_cvel | mpc_sopt | sync | high | all | 4 |" in report
+    assert "Planner settings: `configs/planner.yaml`." in report
     assert "X1: sopt beats cvel" in report
     median_load = float(np.median([r["machine_load_1min"] for r in rows]))
     assert "p10 / p50 / p90: " in report and f" / {median_load:.1f} / " in report
