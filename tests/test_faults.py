@@ -204,7 +204,11 @@ def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
             link.close()
         group.stop_all()
         session.close()
-    time.sleep(0.5)                                     # the planners' parent-death signal
+    # the planner's parent-death signal is a SIGTERM: it closes its session and writes its metrics first, which
+    # took over 0.5 s on a loaded machine
+    deadline = time.monotonic() + 5.0
+    while _pids_mentioning(str(tmp_path)) and time.monotonic() < deadline:
+        time.sleep(0.05)
     assert not _pids_mentioning(str(tmp_path)), "a process of this test is still running"
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]
 
