@@ -19,7 +19,15 @@ from groundstation.hil_world import DronePlacement, Mesh, start_hil
 from groundstation.processes import ProcessGroup
 from onboard import protocol as P
 from onboard.settings import load_onboard_config
-from tests.test_hil import _default_sigint, _events, _land_softly, _pids_mentioning, _take_off, hil
+from tests.test_hil import (
+    _default_sigint,
+    _events,
+    _land_softly,
+    _pids_left_after,
+    _pids_mentioning,
+    _take_off,
+    hil,
+)
 
 pytestmark = pytest.mark.slow
 CFG = load_onboard_config()
@@ -204,12 +212,7 @@ def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
             link.close()
         group.stop_all()
         session.close()
-    # the planner's parent-death signal is a SIGTERM: it closes its session and writes its metrics first, which
-    # took over 0.5 s on a loaded machine
-    deadline = time.monotonic() + 5.0
-    while _pids_mentioning(str(tmp_path)) and time.monotonic() < deadline:
-        time.sleep(0.05)
-    assert not _pids_mentioning(str(tmp_path)), "a process of this test is still running"
+    assert not _pids_left_after(str(tmp_path)), "a process of this test is still running"
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]
 
 
@@ -430,5 +433,4 @@ def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands
     assert "d0 lost" in finish[0]["detail"]
     assert result["hil"]["landed"] == {"d0": False}         # it could not see the landing ...
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]  # ... it was soft
-    time.sleep(0.5)                                          # the planners' parent-death signal
-    assert not _pids_mentioning(str(tmp_path))
+    assert not _pids_left_after(str(tmp_path))              # the planners' parent-death signal

@@ -45,6 +45,15 @@ def _pids_mentioning(text: str) -> list[int]:
     return pids
 
 
+def _pids_left_after(text: str, timeout_s: float = 5.0) -> list[int]:
+    """``_pids_mentioning(text)`` once none is left or ``timeout_s`` has passed: a planner's parent-death signal
+    is a SIGTERM, after which it closes its session and writes its metrics (over 0.5 s on a loaded machine)."""
+    deadline = time.monotonic() + timeout_s
+    while (pids := _pids_mentioning(text)) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    return pids
+
+
 @contextlib.contextmanager
 def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_latency_s: float | None = None):
     group = ProcessGroup(tmp_path / "logs", stop_timeout_s=3.0)
