@@ -231,6 +231,28 @@ def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "metrics.csv").is_file()
 
 
+def test_the_nash_gap_is_zero_at_the_equilibrium_and_positive_for_an_untrained_policy(tmp_path):
+    """tools.lmpg_nash_gap: at MPG's equilibrium strategies (a second solver's answer to the same game) neither
+    player's SQP best response gains anything; an untrained policy's players both gain; gaps are never negative,
+    and the best response's J is what the training's loss gives for it."""
+    from groundstation.warm_start import equilibrium_labels
+    from tools.lmpg_nash_gap import game_of, nash_gaps, validation_states
+
+    trainer = _tiny_trainer(tmp_path, epochs=1)
+    trainer.epoch = 0
+    trainer._save(tmp_path / "checkpoint.pt")
+    game = game_of(tmp_path / "checkpoint.pt", "lemniscate", "high")
+    states, attacker = validation_states(game, 6, seed=4)
+    untrained = nash_gaps(game, states, attacker)
+    assert (untrained["gap"] >= 0).all()
+    assert np.all(untrained["gap"].mean(0) > 0.05 * np.abs(untrained["j_policy"]).mean(0)), untrained
+    np.testing.assert_array_equal(untrained["j_best"], np.minimum(untrained["j_policy"], untrained["j_best"]))
+    labels, solved, _ = equilibrium_labels(game.tracks[0], game.rules, game.config, states, attacker)
+    assert solved.sum() >= 4
+    eq = nash_gaps(game, states[solved], attacker[solved], labels[solved])
+    assert (eq["gap"] >= 0).all() and np.all(eq["gap"] <= 0.1 + 0.01 * np.abs(eq["j_policy"])), eq
+
+
 def test_inputs_are_recovered_exactly_from_a_trajectory():
     from groundstation.warm_start import inputs_of
 
