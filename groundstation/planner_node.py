@@ -119,12 +119,14 @@ class PlannerNode:
                 self.stop.set()
 
     def _warm_up(self) -> None:
-        """One solve from a start-like state (loads compiled code, JIT caches) before announcing readiness."""
+        """One solve from the start grid (both drones hovering at their start positions) before announcing
+        readiness: it loads compiled code and caches, and its plan stays as the first race solve's warm start.
+        (Reset, the MPCs' first race solve started cold: 70-170 ms of wall time in HIL here against 1-10 ms for
+        ``lmpg``, so the MPC's drone left the grid that much later, and the attacker ran into it.)"""
         from planners.plan import Observation, PlayerState
 
         players = tuple(PlayerState(self.track.position(s), np.zeros(3), np.zeros(3), s) for s in self.progress)
         self.planner.plan(Observation(0.0, self.index, players, 0))
-        self.planner.reset()
 
     def run(self) -> None:
         from planners.plan import Observation, PlanStatus, PlayerState

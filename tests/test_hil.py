@@ -312,6 +312,40 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     _check_recording(out / "race.mcap", result)
 
 
+def test_a_planner_node_answers_the_start_warm(tmp_path):
+    """A planner node plans the start grid before it announces itself and keeps that plan: its first race solve
+    from the grid is warm (at most ``sqp.max_iterations``), where a planner that did not plan it starts cold
+    (``max_iterations_cold``) on the same observation. (Cold, ``mpc_sopt`` left the grid 70-170 ms after
+    ``lmpg`` in HIL races here.)"""
+    import argparse
+
+    from groundstation.planner_node import PlannerNode
+    from planners.plan import Observation, PlayerState
+    from planners.planner_config import load_planner_config
+    from planners.registry import PlannerContext, make_planner
+    from planners.rules import load_rules
+    from planners.track import load_track
+
+    track = load_track("lemniscate")
+    progress = [0.0, 1.0]
+    mesh = Mesh()
+    listen, connect = mesh.next()
+    session = P.open_session(listen, connect)
+    try:
+        args = argparse.Namespace(drones=["d0", "d1"], index=1, track="lemniscate", speed="high", laps=1,
+                                  planner_config=None, planner="mpc_sopt", progress=progress)
+        node = PlannerNode(args, session)
+        players = tuple(PlayerState(track.position(s), np.zeros(3), np.zeros(3), s) for s in progress)
+        obs = Observation(0.02, 1, players, 0)
+        cfg = load_planner_config()
+        fresh = make_planner("mpc_sopt", PlannerContext(track, load_rules("high"), cfg, timed=False))
+        assert fresh.plan(obs).iterations > cfg.sqp.max_iterations
+        assert node.planner.plan(obs).iterations <= cfg.sqp.max_iterations
+        node.close()
+    finally:
+        session.close()
+
+
 def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     """``lmpg`` in its own process against ``mpc_cvel``: the race finishes with a verdict, the guard's repairs are
     counted, and on the wire every reference of lmpg's drone is either a repair (the whole 2 s horizon) or the
