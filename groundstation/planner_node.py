@@ -82,6 +82,7 @@ class PlannerNode:
         self.progress = list(args.progress)
         self.session = session
         self.stop = threading.Event()
+        self._stop_requested = False   # set by request_stop (a signal handler): no lock
         self._lock = threading.Lock()
         self.states: dict[str, object] = dict.fromkeys(self.drones)
         self.roles = None
@@ -134,7 +135,7 @@ class PlannerNode:
         P = self.P
         last_obs_ns = 0
         racing = False
-        while not self.stop.is_set():
+        while not (self.stop.is_set() or self._stop_requested):
             with self._lock:
                 roles = self.roles
                 states = [self.states[d] for d in self.drones]
@@ -168,7 +169,7 @@ class PlannerNode:
             self.projected += plan.extras.get("repair") == "projection"
             if plan.message and not plan.status.has_new_plan:
                 self.messages[plan.message] += 1
-            if plan.status is not PlanStatus.FAILED and not self.stop.is_set():
+            if plan.status is not PlanStatus.FAILED and not (self.stop.is_set() or self._stop_requested):
                 self._publish(plan, roles.race_t0_ns)
             last_obs_ns = t_ns
             rest = self.period_s - (time.monotonic() - wall0)
@@ -185,6 +186,12 @@ class PlannerNode:
                 "cpu_times_s": self.cpu_times, "iterations": self.iterations, "statuses": dict(self.statuses),
                 "messages": dict(self.messages), "published": self.published, "guarded": self.guarded,
                 "projected": self.projected}
+
+    def request_stop(self) -> None:
+        """End ``run`` from a signal handler: a plain flag, seen within one replanning period. (``stop.set()``
+        there takes the Event's lock, which the main thread may hold in ``stop.wait``, or a first signal's handler
+        when a second one runs nested: a planner whose groundstation was killed hung like that.)"""
+        self._stop_requested = True
 
     def close(self) -> None:
         self._token.undeclare()
@@ -215,7 +222,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
     def on_signal(signum, frame):
-        node.stop.set()
+        node.request_stop()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)

@@ -93,7 +93,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"onboard run: warning: {warning}", file=sys.stderr)
 
     def on_signal(signum, frame):
-        node.stop.set()
+        node.request_stop()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)

@@ -57,6 +57,7 @@ class OnboardNode:
         self.ctrl = Controller(cfg.controller, vehicle, rate)
         self.sup = Supervisor(cfg.safety, cfg.controller.feedforward_lead_s)
         self.stop = threading.Event()
+        self._stop_requested = False   # set by request_stop (a signal handler): no lock
         self._inbox: deque = deque()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -111,7 +112,7 @@ class OnboardNode:
         next_state = 0
         next_heartbeat = 0
         fds = [self.link.fileno(), self._wake_r]
-        while not self.stop.is_set():
+        while not (self.stop.is_set() or self._stop_requested):
             ready, _, _ = select.select(fds, [], [], 0.05)
             now = time.monotonic_ns()
             imu = self.link.receive(now) if self.link.fileno() in ready else []
@@ -245,6 +246,16 @@ class OnboardNode:
         msg = P.StateEstimate(now, p, v, a, q, omega, std, self.sup.mode, flags, self.sup.last_command_seq,
                               self.sup.last_command_result, self._state_seq)
         self._state_pub.put(msg.encode())
+
+    def request_stop(self) -> None:
+        """End ``run`` from a signal handler: a plain flag and a byte on the wake-up pipe. (``stop.set()`` there
+        takes the Event's lock, and a second signal's handler, run nested inside the first one's, then waits for
+        that lock forever: a burst of SIGINT and SIGTERM hung the process's shutdown.)"""
+        self._stop_requested = True
+        try:
+            os.write(self._wake_w, b"\0")
+        except OSError:
+            pass
 
     def close(self) -> None:
         self._token.undeclare()

@@ -108,6 +108,7 @@ class Emulator:
         self._next_frame_ns = 0      # the mocap clock's next frame (set when the loop starts)
         self._tie = 0
         self.stop = threading.Event()
+        self._stop_requested = False   # set by request_stop (a signal handler): no lock
         self.lateness_ns: list[int] = []
         self.pose_delay_ns: deque = deque(maxlen=200_000)    # a pose's put: how late after capture + latency
         self.slips = 0
@@ -147,7 +148,7 @@ class Emulator:
         self._next_frame_ns = next_tick + round(cfg.mocap.phase_s * 1e9)
         next_truth = next_tick
         self._integrate(dt, sub, start, start)  # the bodies are integrated one IMU period ahead: to next_tick
-        while not self.stop.is_set():
+        while not (self.stop.is_set() or self._stop_requested):
             now = time.monotonic_ns()
             deadline = next_tick if not self._pending else min(next_tick, self._pending[0][0])
             if deadline > now:
@@ -257,6 +258,12 @@ class Emulator:
         for d in self.drones:
             d.fc.close()
 
+    def request_stop(self) -> None:
+        """End ``run`` from a signal handler: a plain flag, seen within one IMU period. (``stop.set()`` there takes
+        the Event's lock, and a second signal's handler, run nested inside the first one's, then waits for that
+        lock forever: 2 of 10 emulators hung on a burst of SIGINT and SIGTERM.)"""
+        self._stop_requested = True
+
     def metrics(self) -> dict:
         late = np.asarray(self.lateness_ns, dtype=float) * 1e-6
         pct = (lambda q: round(float(np.percentile(late, q)), 4)) if late.size else (lambda q: None)
@@ -335,7 +342,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"sim_hil run: warning: {warning}", file=sys.stderr)
 
     def on_signal(signum, frame):
-        emulator.stop.set()
+        emulator.request_stop()
 
     signal.signal(signal.SIGINT, on_signal)
     signal.signal(signal.SIGTERM, on_signal)

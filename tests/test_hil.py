@@ -10,6 +10,7 @@ import contextlib
 import json
 import os
 import signal
+import socket
 import subprocess
 import sys
 import time
@@ -310,6 +311,45 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"
     _check_recording(out / "race.mcap", result)
+
+
+def test_a_burst_of_signals_never_hangs_a_process_in_its_shutdown():
+    """SIGINT and SIGTERM in a burst (a Ctrl-C to the process group while its parent sends SIGTERM, or dies): the
+    emulator and planner processes stop and exit. Their handlers once set a threading.Event, whose lock a second
+    handler, run nested inside the first, waited for forever: 2 of 10 emulators hung on this burst, and a planner
+    outlived its killed groundstation by an hour."""
+    from groundstation.processes import free_ports
+
+    procs = []
+    try:
+        for k in range(8):
+            (fc, companion), (zenoh, planner_zenoh) = free_ports(2, socket.SOCK_DGRAM), free_ports(2)
+            if k % 2:
+                procs.append(subprocess.Popen([sys.executable, "-m", "sim_hil", "run", "--drone",
+                                               f"d0:0,0,0:{fc}:{companion}", "--zenoh-listen",
+                                               f"tcp/127.0.0.1:{zenoh}"], stderr=subprocess.PIPE, text=True))
+            procs.append(subprocess.Popen([sys.executable, "-m", "groundstation.planner_node", "--planner",
+                                           "mpc_cvel", "--drones", "d0", "--index", "0", "--track", "lemniscate",
+                                           "--speed", "high", "--progress", "0", "--zenoh-listen",
+                                           f"tcp/127.0.0.1:{planner_zenoh}"], stderr=subprocess.PIPE, text=True))
+        time.sleep(15.0)                      # up: the planners have warmed up, the emulators are ticking
+        assert all(p.poll() is None for p in procs), [p.stderr.read()[-500:] for p in procs if p.poll() is not None]
+        for p in procs:                       # back to back to each: the handlers run nested
+            for _ in range(150):
+                os.kill(p.pid, signal.SIGINT)
+                os.kill(p.pid, signal.SIGTERM)
+        hung = []
+        for p in procs:
+            try:
+                p.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                hung.append(p.args[2])
+        assert not hung, f"hung in their shutdown: {hung}"
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
 
 
 def test_a_planner_node_answers_the_start_warm(tmp_path):
