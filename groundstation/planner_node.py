@@ -135,7 +135,7 @@ class PlannerNode:
         P = self.P
         last_obs_ns = 0
         racing = False
-        while not (self.stop.is_set() or self._stop_requested):
+        while not self._stopping:
             with self._lock:
                 roles = self.roles
                 states = [self.states[d] for d in self.drones]
@@ -169,7 +169,7 @@ class PlannerNode:
             self.projected += plan.extras.get("repair") == "projection"
             if plan.message and not plan.status.has_new_plan:
                 self.messages[plan.message] += 1
-            if plan.status is not PlanStatus.FAILED and not (self.stop.is_set() or self._stop_requested):
+            if plan.status is not PlanStatus.FAILED and not self._stopping:
                 self._publish(plan, roles.race_t0_ns)
             last_obs_ns = t_ns
             rest = self.period_s - (time.monotonic() - wall0)
@@ -186,6 +186,11 @@ class PlannerNode:
                 "cpu_times_s": self.cpu_times, "iterations": self.iterations, "statuses": dict(self.statuses),
                 "messages": dict(self.messages), "published": self.published, "guarded": self.guarded,
                 "projected": self.projected}
+
+    @property
+    def _stopping(self) -> bool:
+        """The race finished (``stop``, set by the roles callback) or a signal asked to stop."""
+        return self.stop.is_set() or self._stop_requested
 
     def request_stop(self) -> None:
         """End ``run`` from a signal handler: a plain flag, seen within one replanning period. (``stop.set()``

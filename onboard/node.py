@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import os
 import select
-import threading
 import time
 from collections import deque
 
@@ -56,8 +55,7 @@ class OnboardNode:
         self.est = Estimator(cfg.estimator, rate, cfg.loop.max_dt_s)
         self.ctrl = Controller(cfg.controller, vehicle, rate)
         self.sup = Supervisor(cfg.safety, cfg.controller.feedforward_lead_s)
-        self.stop = threading.Event()
-        self._stop_requested = False   # set by request_stop (a signal handler): no lock
+        self._stop_requested = False   # set by request_stop (a signal handler: a plain flag, no lock)
         self._inbox: deque = deque()
         self._wake_r, self._wake_w = os.pipe()
         os.set_blocking(self._wake_r, False)
@@ -112,7 +110,7 @@ class OnboardNode:
         next_state = 0
         next_heartbeat = 0
         fds = [self.link.fileno(), self._wake_r]
-        while not (self.stop.is_set() or self._stop_requested):
+        while not self._stop_requested:
             ready, _, _ = select.select(fds, [], [], 0.05)
             now = time.monotonic_ns()
             imu = self.link.receive(now) if self.link.fileno() in ready else []

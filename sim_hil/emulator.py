@@ -20,7 +20,6 @@ import json
 import select
 import signal
 import sys
-import threading
 import time
 from collections import deque
 from dataclasses import dataclass
@@ -107,8 +106,7 @@ class Emulator:
         self._frame_period_ns = round(1e9 / cfg.mocap.rate_hz)
         self._next_frame_ns = 0      # the mocap clock's next frame (set when the loop starts)
         self._tie = 0
-        self.stop = threading.Event()
-        self._stop_requested = False   # set by request_stop (a signal handler): no lock
+        self._stop_requested = False   # set by request_stop (a signal handler: a plain flag, no lock)
         self.lateness_ns: list[int] = []
         self.pose_delay_ns: deque = deque(maxlen=200_000)    # a pose's put: how late after capture + latency
         self.slips = 0
@@ -148,7 +146,7 @@ class Emulator:
         self._next_frame_ns = next_tick + round(cfg.mocap.phase_s * 1e9)
         next_truth = next_tick
         self._integrate(dt, sub, start, start)  # the bodies are integrated one IMU period ahead: to next_tick
-        while not (self.stop.is_set() or self._stop_requested):
+        while not self._stop_requested:
             now = time.monotonic_ns()
             deadline = next_tick if not self._pending else min(next_tick, self._pending[0][0])
             if deadline > now:

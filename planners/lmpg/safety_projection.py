@@ -68,7 +68,6 @@ class SafetyProjection:
         # no proxsuite fallback: a QP the active set cannot settle is (nearly always) infeasible, and proxsuite took
         # 80-180 ms to say so; the guard's SQP takes over instead
         self._qp = DenseQP(n, self._c, constant_hessian=np.eye(n), fallback=False)
-        self.solves = 0
 
     def __call__(self, x0: np.ndarray, u_hat: np.ndarray, us: np.ndarray, v_max: float,
                  defender: np.ndarray | None, radius: float, safe: Callable[[np.ndarray], bool],
@@ -126,7 +125,6 @@ class SafetyProjection:
             hi[n:] = np.maximum(hi[n:], -reach)
             self._qp.set_rows(c)
             solution = self._qp.solve(-target, lo, hi, self._j_lo, self._j_hi)
-            self.solves += 1
             if solution is None:
                 return None
             jerk = solution
