@@ -51,8 +51,11 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   enabled: true
   margin_mps: 0.125       # repair a plan that comes within this of the role's speed limit (R6), or, as the
   collision_margin_m: 0.1 # attacker, closer to the predicted defender than R3's radius plus this, or further
-  corridor_m: 0.0         # than this from the centre line (0: off; 0.6 turned lmpg_gen's R4/R5 losses into
-                          # lead-time losses, 5 of 40 wins either way, and cost lmpg 57 % -> 35 % in async) ...
+  corridor_m: 0.0         # than this from the centre line (0: off; 0.6 cost lmpg 57 % -> 35 % in async) ...
+  unseen_track_corridor_m: 0.6  # ... or than this on a track the model was not trained on (lmpg_gen on every
+                          # race track; 0: corridor_m there too). Without it lmpg_gen lost 20 of 40 async races
+                          # against mpc_sopt by leaving the track (R5) or missing a gate (R4), with it none (won 6
+                          # and 5 of 40; docs/results.md, C6)
   horizon_s: 0.5          # ... in its first 0.5 s (replanning every 50 ms plus the longest delay flown, 0.3 s)
   repair_time_budget_s: 0.15  # the repair's SQP budget (wall clock); a repair stopped by it while still
                           # unsafe is not flown (previous plan instead). 0.05 (sqp.time_budget_s) cut most repairs on

@@ -81,7 +81,8 @@ class Margins:
 class LMPGGuardSettings:
     """The ``lmpg`` speed guard (``planners.lmpg.planner``): a plan whose first ``horizon_s`` exceed the role's
     limit minus ``margin_mps``, or (attacker) come within R3's radius plus ``collision_margin_m`` of the predicted
-    defender, or leave ``corridor_m`` around the centre line, is repaired: first by projecting the network's
+    defender, or leave ``corridor_m`` around the centre line (``unseen_track_corridor_m`` on a track the model was
+    not trained on), is repaired: first by projecting the network's
     reference onto those rules (``projection_iterations`` linearisations, ``planners.lmpg.safety_projection``),
     where that does not pass the check by the MPC's SQP. Only the start of a
     plan is checked (a new one replaces it every replanning period, delays included; a learned policy's error
@@ -92,6 +93,7 @@ class LMPGGuardSettings:
     margin_mps: float
     collision_margin_m: float
     corridor_m: float
+    unseen_track_corridor_m: float  # the corridor on a track the model was not trained on (0: corridor_m there too)
     horizon_s: float
     repair_time_budget_s: float   # the repair's SQP wall-clock budget (an unconverged, still unsafe one is refused)
     projection_iterations: int    # linearisations of the projection tried before the SQP (0: SQP only)
@@ -103,6 +105,7 @@ class LMPGGuardSettings:
         require(self.repair_time_budget_s > 0, "repair_time_budget_s", "must be positive")
         require(self.collision_margin_m >= 0, "collision_margin_m", "must be >= 0")
         require(self.corridor_m >= 0, "corridor_m", "must be >= 0 (0: no corridor check)")
+        require(self.unseen_track_corridor_m >= 0, "unseen_track_corridor_m", "must be >= 0 (0: corridor_m)")
         require(self.projection_iterations >= 0, "projection_iterations", "must be >= 0 (0: the SQP repairs)")
         require(self.projection_corridor_m >= 0, "projection_corridor_m", "must be >= 0 (0: no corridor rows)")
 

@@ -581,6 +581,36 @@ def test_the_guard_corridor_is_the_distance_to_the_centre_line():
     assert planner._off_corridor(outside, 3.0)
 
 
+def test_a_model_off_the_tracks_it_was_trained_on_gets_the_unseen_track_corridor():
+    """``lmpg_guard.unseen_track_corridor_m``: the generalist on a paper track and a track model on another track
+    check the corridor; a track model on its own track keeps ``corridor_m`` (off by default)."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+
+    rules, config = load_rules("high"), load_planner_config()
+    guard = config.lmpg_guard
+    assert guard.corridor_m == 0.0 < guard.unseen_track_corridor_m
+    lemniscate, trefoil = load_track("lemniscate"), load_track("trefoil")
+    own = LMPGPlanner(lemniscate, rules, config, model_path("lmpg_lemniscate"), timed=False)
+    other = LMPGPlanner(trefoil, rules, config, model_path("lmpg_lemniscate"), timed=False)
+    generalist = LMPGPlanner(lemniscate, rules, config, model_path("lmpg_gen"), "lmpg_gen", timed=False)
+    trained = LMPGPlanner(load_track("train_oval"), rules, config, model_path("lmpg_gen"), "lmpg_gen", timed=False)
+    assert own.on_trained_track and trained.on_trained_track
+    assert not other.on_trained_track and not generalist.on_trained_track
+    assert own.guard_corridor == trained.guard_corridor == 0.0
+    assert other.guard_corridor == generalist.guard_corridor == guard.unseen_track_corridor_m
+    # where the corridor is checked, a plan 0.1 m beyond it is off the corridor; on the trained track it is not
+    s = np.linspace(3.0, 4.0, 5)
+    normal = np.cross(lemniscate.tangent(3.5), [0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal)
+    wide = np.stack([lemniscate.position(x) for x in s]) + (guard.unseen_track_corridor_m + 0.1) * normal
+    assert generalist._off_corridor(wide, 3.0) and not own._off_corridor(wide, 3.0)
+    off = LMPGPlanner(lemniscate, rules, replace(config, lmpg_guard=replace(guard, unseen_track_corridor_m=0.0)),
+                      model_path("lmpg_gen"), "lmpg_gen", timed=False)
+    assert off.guard_corridor == guard.corridor_m
+
+
 def test_the_ablation_variants_change_only_what_they_name():
     """tools/lmpg_ablation: ``lmpg_mix`` predicts with the other checkpoint's opponent network and plans with its
     own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros;

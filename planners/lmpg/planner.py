@@ -10,7 +10,8 @@ thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/m
 approximation error loses the race on the spot. When the policy's plan, within its first ``lmpg_guard.horizon_s``
 (``configs/planner.yaml``), exceeds the role's speed limit minus ``margin_mps`` (R6), or, for the attacker, comes
 closer to the predicted defender than R3's radius plus ``collision_margin_m``, or leaves the ``corridor_m`` around
-the centre line (gates, R4; track limit, R5), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves:
+the centre line (gates, R4; track limit, R5; ``unseen_track_corridor_m`` on a track the model was not trained on, as
+``lmpg_gen`` races), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves:
 this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
 strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records (and the
 race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair
@@ -93,7 +94,10 @@ class LMPGPlanner:
         self.guard = guard and config.lmpg_guard.enabled
         self.guard_margin = config.lmpg_guard.margin_mps
         self.guard_distance = rules.collision_radius_m + config.lmpg_guard.collision_margin_m
-        self.guard_corridor = config.lmpg_guard.corridor_m
+        # a policy off the tracks it learned (lmpg_gen always) strays far more: its own corridor check
+        self.on_trained_track = track.name in (self.meta.get("tracks") or ())
+        unseen = config.lmpg_guard.unseen_track_corridor_m
+        self.guard_corridor = config.lmpg_guard.corridor_m if self.on_trained_track or unseen <= 0 else unseen
         self._guard_stages = max(1, min(self.model.horizon, round(config.lmpg_guard.horizon_s / self.model.dt)))
         # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
@@ -207,7 +211,7 @@ class LMPGPlanner:
         return ""
 
     def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
-        """Whether any of ``positions`` (n, 3) is further than ``lmpg_guard.corridor_m`` from the centre line (gates
+        """Whether any of ``positions`` (n, 3) is further than the guard's corridor from the centre line (gates
         (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
         if self.guard_corridor <= 0:
             return False
