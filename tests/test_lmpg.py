@@ -231,6 +231,43 @@ def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states
     assert (tmp_path / "checkpoint.pt").is_file() and (tmp_path / "metrics.csv").is_file()
 
 
+def test_the_defenders_best_response_does_not_depend_on_the_attackers_strategy():
+    """The paper's J^i (Eq. 4): the collision term is the attacker's, and the opponent's progress enters as a
+    constant, so the defender's cost changes with the attacker's strategy by a term its own inputs do not move.
+    Its gradient in its own inputs is therefore the same against any attacker, and its equilibrium strategy is its
+    own contouring optimum, the problem ``mpc_sopt`` solves as its prediction (docs/results.md, target 2). The
+    attacker's gradient does change with the defender's strategy (its collision term), which the test checks too."""
+    from planners.lmpg.planner import model_path
+    from tools.lmpg_nash_gap import game_of, validation_states
+
+    game = game_of(model_path("lmpg_lemniscate"), "lemniscate", "high")
+    states, attacker = validation_states(game, 16, seed=3)
+    rng = np.random.default_rng(0)
+    limit = game._limit.numpy()
+
+    def strategies():
+        return rng.uniform(-0.5, 0.5, size=(len(states), 2, game.model.horizon, 4)) * limit
+
+    base = strategies()
+    changed_attacker = []
+    for keep in range(2):
+        # the other player's inputs change, player ``keep``'s stay
+        moved = base.copy()
+        moved[:, 1 - keep] = strategies()[:, 1 - keep]
+        grad, cost = [], []
+        for trial in (base, moved):
+            us = torch.tensor(trial, requires_grad=True)
+            j = game.losses(0, states, attacker, us)
+            (g,) = torch.autograd.grad(j[:, keep].sum(), us)
+            grad.append(g[:, keep].numpy())
+            cost.append(j[:, keep].detach().numpy())
+        defends = attacker != keep
+        np.testing.assert_allclose(grad[0][defends], grad[1][defends], rtol=1e-9, atol=1e-9)
+        assert np.abs(cost[0][defends] - cost[1][defends]).max() > 1e-3    # the opponent's progress term moved
+        changed_attacker.append(np.abs(grad[0][~defends] - grad[1][~defends]).max())
+    assert max(changed_attacker) > 1e-3, changed_attacker
+
+
 def test_the_nash_gap_is_zero_at_the_equilibrium_and_positive_for_an_untrained_policy(tmp_path):
     """tools.lmpg_nash_gap: at MPG's equilibrium strategies (a second solver's answer to the same game) neither
     player's SQP best response gains anything; an untrained policy's players both gain; gaps are never negative,
