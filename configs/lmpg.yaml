@@ -25,8 +25,8 @@ training:
   relax_fraction: 0.05      # epsilon: limits relaxed by 5 % during collection
   validation_states: 256
   speed_margin_mps: 0.5     # planner.yaml plans 0.25 under R6's limit; the policy gets 0.5
-  eval_every: 10            # epochs between evaluation races against mpc_cvel
-  eval_races: 4
+  eval_every: 10            # epochs between evaluation races against mpc_cvel (and the final checkpoint; 0: none)
+  eval_races: 4             # pairs of races from one start, roles swapped
   eval_laps: 1
   start:
     gap_min_m: 0.3

@@ -6,7 +6,8 @@ on one step) or planning anew with Gaussian input noise, the limits relaxed by e
 is stored; (2) simultaneous gradient play — shuffled minibatches of the stored states, each network descending
 its own cost (``planners.lmpg.game``). Metrics per epoch go to ``metrics.csv`` and TensorBoard, a checkpoint
 with the full configuration to ``checkpoint.pt`` (atomically), and every ``eval_every`` epochs a few races
-against ``mpc_cvel`` are run. Deterministic for a given seed on one thread.
+against ``mpc_cvel`` are run (and on the final checkpoint, the warm start's alone too). Deterministic for a
+given seed on one thread.
 """
 
 from __future__ import annotations
@@ -308,10 +309,10 @@ class Trainer:
                                                            "lmpg_training"))
         tr = self.settings.training
         wins = 0
-        for k in range(tr.eval_races):
-            track = self.tracks[k % len(self.tracks)].source
+        for k in range(tr.eval_races):  # a start per pair of races, both role assignments (as a tournament)
+            track = self.tracks[(k // 2) % len(self.tracks)].source
             res = run_race(RaceSetup(("lmpg_training", "mpc_cvel"), track, self.setup.speed, ExecutionMode("async"),
-                                     seed=1000 + k, swap=bool(k % 2), laps=tr.eval_laps)).result
+                                     seed=1000 + k // 2, swap=bool(k % 2), laps=tr.eval_laps)).result
             wins += res.winner == 0
         return {"eval_races": tr.eval_races, "eval_wins_vs_mpc_cvel": wins}
 
@@ -358,9 +359,15 @@ class Trainer:
             bar.set_postfix(val0=f"{val[0]:.1f}", val1=f"{val[1]:.1f}", steps_s=row["steps_per_s"])
         if writer is not None:
             writer.close()
-        if tr.eval_every and tr.eval_races and self.history and "eval_races" not in self.history[-1]:
-            self.history[-1].update(self.evaluate())  # the final checkpoint is always evaluated
+        if tr.eval_every and tr.eval_races and (not self.history or "eval_races" not in self.history[-1]):
+            # the final checkpoint is always evaluated, the warm start alone (the shipped recipe) too
+            if not self.history:
+                val = self.validate()
+                self.history.append({"epoch": self.epoch, "val_cost_0": float(val[0]), "val_cost_1": float(val[1])})
+                self._save(self.out / "checkpoint.pt")
+            self.history[-1].update(self.evaluate())
             self._write_metrics()
+            self._save(self.out / "checkpoint.pt")  # its history holds the evaluation
         return self.history
 
     # ------------------------------------------------------------------ files

@@ -207,7 +207,7 @@ def test_batched_cost_equals_the_planners_cost_and_its_gradient_the_finite_diffe
 
 
 # ----------------------------------------------------------------------------- training and the planner
-def _tiny_trainer(out, seed=0, epochs=2, resume=None, warm_states=0):
+def _tiny_trainer(out, seed=0, epochs=2, resume=None, warm_states=0, eval_every=0, eval_races=0):
     from dataclasses import replace
 
     from groundstation.train import Trainer, TrainSetup
@@ -215,11 +215,38 @@ def _tiny_trainer(out, seed=0, epochs=2, resume=None, warm_states=0):
 
     base = load_lmpg_settings()
     tr = replace(base.training, episodes_per_epoch=2, start_states_per_epoch=160, batch_size=32, passes_per_epoch=3,
-                 validation_states=64, eval_every=0, epochs=epochs,
+                 validation_states=64, eval_every=eval_every, eval_races=eval_races, eval_laps=1, epochs=epochs,
                  warm_start=replace(base.training.warm_start, states_per_track=warm_states, passes=100, workers=1,
                                             dagger_rounds=1, dagger_episodes=1))
     settings = replace(base, network=replace(base.network, hidden=(64, 64)), training=tr)
     return Trainer(TrainSetup(("lemniscate",), seed=seed, out=str(out), quiet=True, resume=resume), settings)
+
+
+def test_a_run_without_alg1_epochs_still_evaluates_its_checkpoint(tmp_path, monkeypatch):
+    """The shipped recipe is the warm start alone (no epochs): its checkpoint gets the evaluation races too, in
+    metrics.csv and in the checkpoint's history; the two races share a start with the roles swapped."""
+    import csv
+
+    from groundstation.train import Trainer
+
+    calls = []
+    original = Trainer.evaluate
+
+    def counted(self):
+        calls.append(self.epoch)
+        return original(self)
+
+    trainer = _tiny_trainer(tmp_path, epochs=0, eval_every=10, eval_races=2)
+    monkeypatch.setattr(Trainer, "evaluate", counted)
+    history = trainer.run()
+    assert calls == [0] and len(history) == 1
+    row = history[0]
+    assert row["epoch"] == 0 and row["eval_races"] == 2 and 0 <= row["eval_wins_vs_mpc_cvel"] <= 2
+    assert np.isfinite(row["val_cost_0"]) and np.isfinite(row["val_cost_1"])
+    with open(tmp_path / "metrics.csv") as fh:
+        assert [int(r["eval_races"]) for r in csv.DictReader(fh)] == [2]
+    saved = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=False)
+    assert saved["history"] == history
 
 
 def test_a_short_training_run_lowers_both_players_costs_on_the_validation_states(tmp_path):
