@@ -720,3 +720,18 @@ def test_the_ablation_variants_change_only_what_they_name():
     assert wide.widen == 0.2
     assert np.array_equal(wide.predict(opp, ego, True), shipped.predict(opp, ego, True))
     assert np.allclose(wide.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))
+
+
+def test_a_model_card_names_the_trainings_own_evaluation():
+    """tools/ship_model: the card's table has the final checkpoint's evaluation races when the history has them."""
+    from tools.ship_model import card
+
+    data = {"network": {"hidden": [8]}, "tracks": ["lemniscate"], "speed": "high", "setup": {"seed": 3},
+            "epoch": 0, "steps": 0, "wall_time_s": 60.0, "machine": "m",
+            "history": [{"epoch": 0, "val_cost_0": 1.0, "val_cost_1": 2.0, "eval_races": 4,
+                         "eval_wins_vs_mpc_cvel": 3}]}
+    text = card("lmpg_test", data, "groundstation train", [])
+    assert "| training's evaluation of the final checkpoint (async, against mpc_cvel) | 3 of 4 races won |" in text
+    assert "| final validation J^0 / J^1 | 1.0 / 2.0 |" in text
+    del data["history"][0]["eval_races"]
+    assert "training's evaluation" not in card("lmpg_test", data, "", [])

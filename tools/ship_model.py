@@ -43,7 +43,11 @@ def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[
              f"| wall time in rollouts and updates | {data.get('wall_time_s', float('nan')) / 60:.1f} min |",
              f"| machine | {data.get('machine')} |",
              f"| final validation J^0 / J^1 | {last.get('val_cost_0', float('nan')):.1f} / "
-             f"{last.get('val_cost_1', float('nan')):.1f} |", ""]
+             f"{last.get('val_cost_1', float('nan')):.1f} |"]
+    if "eval_races" in last:
+        lines.append(f"| training's evaluation of the final checkpoint (async, against mpc_cvel) | "
+                     f"{last['eval_wins_vs_mpc_cvel']} of {last['eval_races']} races won |")
+    lines.append("")
     for title, rows in evaluations:
         lines += [f"## Evaluation: {title}", "", "| A | B | races | A wins | win rate | 95 % CI | p (vs 50 %) |",
                   "|---|---|---|---|---|---|---|"]
