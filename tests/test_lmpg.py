@@ -678,7 +678,8 @@ def test_a_model_off_the_tracks_it_was_trained_on_gets_the_unseen_track_corridor
 def test_the_ablation_variants_change_only_what_they_name():
     """tools/lmpg_ablation: ``lmpg_mix`` predicts with the other checkpoint's opponent network and plans with its
     own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros;
-    ``lmpg_wide_prediction`` moves a predicted defender away from the centre line by the ramp it names."""
+    ``lmpg_wide_prediction`` moves a predicted defender away from the centre line by the ramp it names;
+    ``lmpg_sopt_prediction`` predicts as ``mpc_sopt``."""
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.plan import Observation, PlayerState
     from planners.registry import PlannerContext, make_planner
@@ -720,6 +721,17 @@ def test_the_ablation_variants_change_only_what_they_name():
     assert wide.widen == 0.2
     assert np.array_equal(wide.predict(opp, ego, True), shipped.predict(opp, ego, True))
     assert np.allclose(wide.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))
+    # lmpg_sopt_prediction: the prediction in its plan is mpc_sopt's of the same observation, its ego network the
+    # shipped one's
+    from planners.mpc import ContouringMPC
+
+    sopt = make_planner("lmpg_sopt_prediction", ctx)
+    obs = Observation(0.0, 0, players, 0)
+    plan = sopt.plan(obs)
+    np.testing.assert_allclose(plan.opponent, ContouringMPC(track, rules, config, "sopt", False).predict(obs, 1),
+                               atol=1e-9)
+    assert not np.allclose(plan.opponent[:, 0:3], shipped.predict(opp, ego, False)[:, 0:3], atol=1e-3)
+    assert np.allclose(sopt.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))
 
 
 def test_a_model_card_names_the_trainings_own_evaluation():

@@ -13,6 +13,8 @@ tournament or a race). The variants exist only in this process, so a tournament 
   (checkpoint files; default the track's shipped model for both);
 * ``mpc_sopt_margin`` / ``mpc_cvel_margin``: the MPCs planning ``--margin`` m/s under the role's speed limit
   (the guard's repair plans at the policy's training margin, ``configs/lmpg.yaml: speed_margin_mps``);
+* ``lmpg_sopt_prediction``: the ``--ego`` checkpoint (default the shipped model) predicting the opponent as
+  ``mpc_sopt`` does (the opponent's own contouring problem, solved by the SQP) instead of by its opponent network;
 * ``lmpg_wide_prediction``: the ``--ego`` checkpoint (default the shipped model) with its prediction of a
   defender pushed away from the centre line, by ``--widen`` m at the horizon's end (linearly from 0 at its
   start): what the prediction matters for is the attacker's repair (its collision term).
@@ -67,6 +69,29 @@ class WidePredictionLMPG(LMPGPlanner):
         return xs
 
 
+class SoptPredictionLMPG(LMPGPlanner):
+    """The opponent predicted as ``mpc_sopt`` predicts it (``ContouringMPC.predict``: its own contouring problem,
+    no collision term, its role's speed limit, solved by the SQP), not by the opponent network."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._sopt = ContouringMPC(self.track, self.rules, self.config, "sopt", kwargs.get("timed", True))
+        self._obs = None
+
+    def reset(self) -> None:
+        super().reset()
+        self._sopt.reset()
+
+    def plan(self, obs):
+        self._obs = obs
+        return super().plan(obs)
+
+    def predict(self, opp, ego, opp_attacks, opp_rows=None):
+        if self._obs is None or self._obs.opponent is None:
+            return super().predict(opp, ego, opp_attacks, opp_rows)
+        return self._sopt.predict(self._obs, self._obs.opponent)
+
+
 def _checkpoint(path: str | None, ctx) -> Path:
     return Path(path) if path else model_path(f"lmpg_{ctx.track.name}")
 
@@ -99,6 +124,11 @@ def register_variants(ego: str | None = None, prediction: str | None = None, mar
         planner.widen = widen
         return planner
 
+    def sopt(ctx):
+        return SoptPredictionLMPG(ctx.track, ctx.rules, ctx.config, _checkpoint(ego, ctx), "lmpg_sopt_prediction",
+                                  timed=ctx.timed)
+
+    registry.register("lmpg_sopt_prediction", sopt)
     registry.register("lmpg_wide_prediction", wide)
     registry.register("lmpg_cold_repair", lmpg(ColdRepairLMPG, "lmpg_cold_repair"))
     registry.register("lmpg_cvel_prediction", lmpg(CvelPredictionLMPG, "lmpg_cvel_prediction"))
@@ -115,7 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     cut = argv.index("--")
     parser = argparse.ArgumentParser(prog="lmpg_ablation", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--ego", default=None, help="lmpg_mix, lmpg_wide_prediction: the ego network's checkpoint")
+    parser.add_argument("--ego", default=None,
+                        help="lmpg_mix, lmpg_wide_prediction, lmpg_sopt_prediction: the ego network's checkpoint")
     parser.add_argument("--prediction", default=None, help="lmpg_mix: the opponent network's checkpoint")
     parser.add_argument("--margin", type=float, default=0.5, help="mpc_*_margin: speed margin, m/s (default 0.5)")
     parser.add_argument("--widen", type=float, default=0.2,
