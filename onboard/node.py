@@ -121,6 +121,12 @@ class OnboardNode:
                 except BlockingIOError:
                     pass
             triggered, poses = self._drain(now)
+            if triggered and not imu:
+                # an IMU frame that arrived while the pose was fused joins this control step: one step for both,
+                # and the sample is not kept waiting behind a pose-triggered step (a pose and an IMU frame of
+                # the same tick otherwise cost two steps and ~0.4 ms of period jitter)
+                now = time.monotonic_ns()
+                imu = self.link.receive(now)
             for sample in imu:
                 self.est.add_imu(sample.t_ns, sample.acc, sample.gyro)
                 self.ctrl.on_imu(sample.gyro - self.est.gyro_bias, self.link.rotors)
