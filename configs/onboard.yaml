@@ -10,6 +10,11 @@ link:                                # MAVLink from the flight controller: a val
   imu_max_accel_mps2: 160.0          # the IMU's range (+-16 g)
   imu_max_rate_radps: 35.0           # (+-2000 deg/s)
   max_rotor_radps: 10000.0
+clock_sync:                          # the drone's clock against the ground clock (the groundstation's; onboard/clock_sync.py)
+  rate_hz: 10.0                      # requests per second (race/<drone>/clock/request)
+  window: 50                         # the offset of the shortest round trip among the last 50 exchanges (5 s)
+  min_samples: 3                     # until then no pose is fused and no reference taken: no arming
+  max_rtt_s: 0.01                    # a longer round trip is not used: its error bound rtt / 2 must stay within estimator.max_pose_lead_s
 estimator:
   accel_noise_std_mps2: 0.3          # process noise, per sample at the nominal rate (covers model error)
   gyro_noise_std_radps: 0.01

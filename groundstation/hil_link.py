@@ -1,5 +1,9 @@
 """The groundstation's view of drones over Zenoh: latest state per drone, liveliness, emulator events and
 truth (HIL), and commands with their acknowledgement (a state message echoing the command's sequence number).
+
+It is also the drones' time server: it answers each drone's ``ClockSync`` requests with this computer's
+``time.monotonic_ns()`` (the ground clock every message is stamped on), so that a drone computer with a clock
+of its own converts at its boundary (``onboard.clock_sync``).
 """
 
 from __future__ import annotations
@@ -17,14 +21,15 @@ from onboard import protocol as P
 class DroneLink:
     """Zenoh client for a set of drones; thread-safe latest values, waits with timeouts."""
 
-    def __init__(self, session, drones: list[str], record_truth: bool = False):
+    def __init__(self, session, drones: list[str], record_truth: bool = False, time_server: bool = True):
         self.session = session
         self.drones = [P.check_name(d) for d in drones]
         self._lock = threading.Lock()
         self._cond = threading.Condition(self._lock)
         self.state: dict[str, P.StateEstimate | None] = dict.fromkeys(self.drones)
         self.heard_ns: dict[str, int | None] = dict.fromkeys(self.drones)   # this computer's clock at receipt
-        # min over states of (receipt here - the drone's stamp): the drone's clock offset plus the least transport
+        # min over synchronised states of (receipt here - the drone's stamp): the synchronisation's error plus the
+        # least transport
         self.clock_gap_ns: dict[str, int | None] = dict.fromkeys(self.drones)
         self.truth: dict[str, P.SimTruth | None] = dict.fromkeys(self.drones)
         self.truth_log: dict[str, list[P.SimTruth]] = defaultdict(list)
@@ -33,7 +38,8 @@ class DroneLink:
         self.record_truth = record_truth
         self._seq = itertools.count(1)
         self._decoders = {"state": P.Decoder(P.StateEstimate), "truth": P.Decoder(P.SimTruth),
-                          "event": P.Decoder(P.SimEvent)}
+                          "event": P.Decoder(P.SimEvent), "clock": P.Decoder(P.ClockSync)}
+        self.clock_replies = 0
         self._subs = []
         for d in self.drones:
             self._subs.append(session.declare_subscriber(P.state_key(d), self._on("state", d)))
@@ -41,6 +47,10 @@ class DroneLink:
             self._subs.append(session.declare_subscriber(P.sim_event_key(d), self._on("event", d)))
         self._subs.append(session.liveliness().declare_subscriber(P.ALIVE_PATTERN, self._on_alive, history=True))
         self._cmd_pubs = {d: P.reliable_publisher(session, P.command_key(d)) for d in self.drones}
+        if time_server:
+            self._clock_pubs = {d: P.fast_publisher(session, P.clock_reply_key(d)) for d in self.drones}
+            for d in self.drones:
+                self._subs.append(session.declare_subscriber(P.clock_request_key(d), self._on_clock_request(d)))
         self._fault_pubs = {d: P.reliable_publisher(session, P.sim_fault_key(d)) for d in self.drones}
 
     def _on(self, kind: str, drone: str):
@@ -55,8 +65,9 @@ class DroneLink:
                     now = time.monotonic_ns()
                     self.state[drone] = msg
                     self.heard_ns[drone] = now
-                    gap = self.clock_gap_ns[drone]
-                    self.clock_gap_ns[drone] = now - msg.stamp_ns if gap is None else min(gap, now - msg.stamp_ns)
+                    if msg.has(P.StateFlag.CLOCK_SYNCED):
+                        gap = self.clock_gap_ns[drone]
+                        self.clock_gap_ns[drone] = now - msg.stamp_ns if gap is None else min(gap, now - msg.stamp_ns)
                 elif kind == "truth":
                     self.truth[drone] = msg
                     if self.record_truth:
@@ -64,6 +75,18 @@ class DroneLink:
                 else:
                     self.events[drone].append(msg)
                 self._cond.notify_all()
+        return callback
+
+    def _on_clock_request(self, drone: str):
+        decode, pub = self._decoders["clock"], self._clock_pubs[drone]
+
+        def callback(sample) -> None:
+            received = time.monotonic_ns()
+            msg = decode(sample.payload.to_bytes())
+            if msg is None or msg.reply:
+                return
+            pub.put(msg.answer(received, time.monotonic_ns()).encode())
+            self.clock_replies += 1
         return callback
 
     def _on_alive(self, sample) -> None:
@@ -97,14 +120,24 @@ class DroneLink:
         self.wait_for(lambda: all(self.state[d] is not None and predicate(self.state[d]) for d in drones),
                       timeout, what)
 
-    def check_clocks(self, max_gap_s: float) -> None:
-        """Raise ``RuntimeError`` if a drone's state stamps are further than ``max_gap_s`` from this computer's
-        clock at their receipt (best case over every state so far).
+    def unsynced(self) -> list[str]:
+        """The drones whose latest state does not say ``CLOCK_SYNCED`` (or that were never heard)."""
+        with self._lock:
+            return [d for d in self.drones if self.state[d] is None or not self.state[d].has(P.StateFlag.CLOCK_SYNCED)]
 
-        Every message carries its sender's ``time.monotonic_ns()``; planners extrapolate one drone's state to
-        another's stamp and the referee and the drones compare stamps across nodes, which is only valid while
-        every node reads the same clock (one machine, as in ``--world hil``). Until the stack synchronises
-        clocks, a race whose drones read other clocks must not start."""
+    def check_clocks(self, max_gap_s: float) -> None:
+        """Raise ``RuntimeError`` if a drone is not synchronised to this computer's clock, or its state stamps are
+        further than ``max_gap_s`` from this clock at their receipt (best case over its synchronised states).
+
+        Planners extrapolate one drone's state to another's stamp, the referee judges stamps against its clock
+        and the drones sample references on theirs: every stamp must be on one clock. The drones convert theirs
+        by the offset they measure against this link's time server; a gap left means that went wrong (a time
+        server on another computer than the mocap's, a clock that jumped)."""
+        unsynced = self.unsynced()
+        if unsynced:
+            raise RuntimeError(f"clock not synchronised: {', '.join(unsynced)} did not measure their clock's offset "
+                               "to this computer's (race/<drone>/clock/request unanswered or too slow; "
+                               "configs/onboard.yaml: clock_sync)")
         with self._lock:
             gaps = dict(self.clock_gap_ns)
         off = {d: g * 1e-9 for d, g in gaps.items() if g is not None and abs(g * 1e-9) > max_gap_s}
@@ -112,10 +145,8 @@ class DroneLink:
             listed = ", ".join(f"{d} {g:+.3f} s" for d, g in off.items())
             raise RuntimeError(
                 f"clock mismatch: the state stamps of {listed} differ from this computer's clock at receipt by more "
-                f"than {max_gap_s} s (configs/hil.yaml: groundstation.max_clock_gap_s). Every node stamps with its "
-                "own monotonic clock, which agree only on one machine; the stack does not synchronise clocks yet, "
-                "so it races only drones whose onboard process runs on the groundstation's machine (--world hil, "
-                "or a live setup on one computer)")
+                f"than {max_gap_s} s (configs/hil.yaml: groundstation.max_clock_gap_s), though the drones say "
+                "they are synchronised: is the mocap stamping on another computer's clock than this one's?")
 
     # ------------------------------------------------------------------------------------------ commands
     def send(self, drone: str, kind: P.CommandKind, target=(0.0, 0.0, 0.0), yaw: float = 0.0,

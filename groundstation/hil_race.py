@@ -148,8 +148,14 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
                           options.mocap_latency_s)
             planners = _start_planners(group, mesh, setup, drones, grid.progress, out, settings.planner_nice)
             link.wait_alive(drones, settings.startup_timeout_s)
-            link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), settings.startup_timeout_s,
-                             "fresh estimates from every drone")
+            try:
+                link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), settings.startup_timeout_s,
+                                 "fresh estimates from every drone")
+            except TimeoutError as exc:
+                if unsynced := link.unsynced():   # a drone fuses no pose before it knows its clock's offset
+                    raise TimeoutError(f"{exc}: {', '.join(unsynced)} never synchronised its clock with this "
+                                       "computer's (race/<drone>/clock/request unanswered)") from None
+                raise
             link.check_clocks(settings.max_clock_gap_s)  # before anything arms
             timings["startup_s"] = round(time.monotonic() - wall0, 3)
             _to_start(link, drones, starts, settings, group)

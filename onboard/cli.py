@@ -29,6 +29,9 @@ def build_parser() -> argparse.ArgumentParser:
                      help="Zenoh config file (default configs/zenoh/peer.json5; tools/zenoh_secure.py writes "
                           "authenticated ones)")
     run.add_argument("--metrics", default=None, help="write loop and latency metrics (JSON) here on exit")
+    run.add_argument("--clock-offset-s", type=float, default=0.0, metavar="SECONDS",
+                     help="testing: run this process on its monotonic clock plus SECONDS, as a drone computer with a "
+                          "clock of its own (its offset to the ground clock is measured and corrected; default 0)")
     return parser
 
 
@@ -63,6 +66,8 @@ def main(argv: list[str] | None = None) -> int:
     for name in ("fc_port", "port"):
         if not 1024 <= getattr(args, name) <= 65535:
             return fail(f"--{name.replace('_', '-')} must be in 1024..65535")
+    if not abs(args.clock_offset_s) <= 1e6:
+        return fail("--clock-offset-s must be a finite number of seconds within +-1e6")
     # Zenoh's runtime threads (started with the session) and callback threads (started with each subscriber)
     # inherit the scheduling of the thread that creates them: create them at zenoh_thread_priority, then put
     # this (the loop's) thread at scheduling_priority.
@@ -87,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # zenoh raises its own error type for a bad config file
         link.close()
         return fail(f"Zenoh session: {exc}")
-    node = OnboardNode(args.drone, cfg, vehicle, link, session)
+    node = OnboardNode(args.drone, cfg, vehicle, link, session, round(args.clock_offset_s * 1e9))
     warning = warning or set_realtime(loop_priority)
     if warning:
         print(f"onboard run: warning: {warning}", file=sys.stderr)

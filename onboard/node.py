@@ -8,6 +8,13 @@ without waiting for the next IMU sample and a kill stops them within one control
 published at ``state_rate_hz`` with the mode and flags; a liveliness token ``race/<drone>/alive`` says the
 process is up.
 
+Clocks: the loop runs on this computer's ``time.monotonic_ns()`` (plus ``clock_offset_ns``, a test's stand-in for
+a drone computer whose clock has another origin); every stamp on the wire is the ground clock's. The node
+measures the offset (:mod:`onboard.clock_sync`, 10 Hz requests the groundstation answers) and converts at its
+boundary: a pose's capture time, a reference's times and a command's stamp in, the state's stamp out. Until the
+offset is known it fuses no pose and takes no reference, so its estimate is never fresh and it does not arm;
+commands (a kill above all) act at once, whatever the clock.
+
 Measured (``metrics()``, written as JSON on exit with ``--metrics``): the control period and its jitter, the
 compute time per step, mocap-to-command latency (from the pose's capture stamp and from its arrival) and its
 parts (capture stamp to the Zenoh callback, callback to the loop, the EKF's pose fusion), the reference
@@ -16,6 +23,7 @@ latency (publication stamp to arrival) and the kill-to-command time.
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import select
 import time
@@ -24,6 +32,7 @@ from collections import deque
 import numpy as np
 
 from onboard import protocol as P
+from onboard.clock_sync import ClockSyncEstimator
 from onboard.controller import Controller
 from onboard.estimator import Estimator
 from onboard.mavlink_link import FlightControllerLink
@@ -45,8 +54,10 @@ def _pct(values, scale: float = 1e-6) -> dict:
 
 class OnboardNode:
     def __init__(self, drone: str, cfg: OnboardConfig, vehicle: VehicleModel, link: FlightControllerLink,
-                 session):
+                 session, clock_offset_ns: int = 0):
         self.drone = P.check_name(drone)
+        self._clock_offset_ns = int(clock_offset_ns)
+        self.clock = ClockSyncEstimator(cfg.clock_sync)
         self.cfg = cfg
         self.vehicle = vehicle
         self.link = link
@@ -61,11 +72,14 @@ class OnboardNode:
         os.set_blocking(self._wake_r, False)
         os.set_blocking(self._wake_w, False)
         self._decoders = {"pose": P.Decoder(P.MocapPose), "reference": P.Decoder(P.Reference),
-                          "command": P.Decoder(P.Command)}
+                          "command": P.Decoder(P.Command), "clock": P.Decoder(P.ClockSync)}
         self._subs = [session.declare_subscriber(P.mocap_pose_key(drone), self._callback("pose")),
                       session.declare_subscriber(P.reference_key(drone), self._callback("reference")),
-                      session.declare_subscriber(P.command_key(drone), self._callback("command"))]
+                      session.declare_subscriber(P.command_key(drone), self._callback("command")),
+                      session.declare_subscriber(P.clock_reply_key(drone), self._callback("clock"))]
         self._state_pub = P.fast_publisher(session, P.state_key(drone))
+        self._clock_pub = P.fast_publisher(session, P.clock_request_key(drone))
+        self.unsynced_drops = {"pose": 0, "reference": 0}   # refused before the clock offset was known
         self._token = session.liveliness().declare_token(P.alive_key(drone))
         self._state_seq = 0
         self._last_control_ns: int | None = None
@@ -93,7 +107,7 @@ class OnboardNode:
         decode = self._decoders[kind]
 
         def callback(sample) -> None:
-            arrival = time.monotonic_ns()
+            arrival = self.now_ns()
             msg = decode(sample.payload.to_bytes())
             if msg is None:
                 return
@@ -104,15 +118,20 @@ class OnboardNode:
                 pass
         return callback
 
+    def now_ns(self) -> int:
+        """This computer's clock (the loop's time base), ns."""
+        return time.monotonic_ns() + self._clock_offset_ns
+
     # ------------------------------------------------------------------------------------------ loop
     def run(self) -> None:
         state_period = int(1e9 / self.cfg.loop.state_rate_hz)
-        next_state = 0
+        sync_period = int(1e9 / self.cfg.clock_sync.rate_hz)
+        next_state = next_sync = 0
         next_heartbeat = 0
         fds = [self.link.fileno(), self._wake_r]
         while not self._stop_requested:
             ready, _, _ = select.select(fds, [], [], 0.05)
-            now = time.monotonic_ns()
+            now = self.now_ns()
             imu = self.link.receive(now) if self.link.fileno() in ready else []
             if self._wake_r in ready:
                 try:
@@ -125,7 +144,7 @@ class OnboardNode:
                 # an IMU frame that arrived while the pose was fused joins this control step: one step for both,
                 # and the sample is not kept waiting behind a pose-triggered step (a pose and an IMU frame of
                 # the same tick otherwise cost two steps and ~0.4 ms of period jitter)
-                now = time.monotonic_ns()
+                now = self.now_ns()
                 imu = self.link.receive(now)
             for sample in imu:
                 self.est.add_imu(sample.t_ns, sample.acc, sample.gyro)
@@ -145,12 +164,15 @@ class OnboardNode:
                 self.compute_ns.append(time.perf_counter_ns() - t0)
                 if sent is not None:
                     for pose, arrival in poses:
-                        self.pose_age_ns.append(sent - pose.stamp_ns)
+                        self.pose_age_ns.append(sent - pose.stamp_ns)     # both on this clock
                         self.pose_arrival_ns.append(sent - arrival)
                         self.pose_transport_ns.append(arrival - pose.stamp_ns)
             if now >= next_state:
                 next_state = now + state_period
                 self._publish_state(now)
+            if now >= next_sync:
+                next_sync = now + sync_period
+                self._clock_pub.put(self.clock.request(self.now_ns()).encode())
             if now >= next_heartbeat:
                 next_heartbeat = now + 1_000_000_000
                 self.link.heartbeat()
@@ -161,10 +183,17 @@ class OnboardNode:
         est_view = None
         while self._inbox:
             kind, msg, arrival = self._inbox.popleft()
+            if kind == "clock":
+                self.clock.on_reply(msg, arrival)
+                continue
             triggered = True
+            if kind != "command" and not self.clock.synced:
+                self.unsynced_drops[kind] += 1
+                continue
+            msg = self._to_local(kind, msg)
             if kind == "command":
                 if msg.kind is P.CommandKind.KILL:
-                    self.kill_arrivals_ns.append(arrival)
+                    self.kill_arrivals_ns.append(self.clock.to_ground(arrival))
                 est_view = est_view or self._view(now)
                 actions = self.sup.on_command(msg, now, est_view)
                 self._execute(actions, msg)
@@ -180,18 +209,29 @@ class OnboardNode:
                 self.sup.on_reference(msg, now)
         return triggered, poses
 
+    def _to_local(self, kind: str, msg):
+        """A message's ground-clock times on this computer's clock."""
+        off = self.clock.offset_ns
+        if off == 0:
+            return msg
+        if kind == "pose":      # on the latency path: the constructor, not dataclasses.replace (~3x slower)
+            return P.MocapPose(msg.stamp_ns - off, msg.p, msg.q, msg.seq)
+        if kind == "reference":
+            return dataclasses.replace(msg, t0_ns=msg.t0_ns - off, stamp_ns=msg.stamp_ns - off)
+        return dataclasses.replace(msg, stamp_ns=msg.stamp_ns - off)
+
     def _execute(self, actions: list[Action], cmd: P.Command | None = None) -> None:
         for action in actions:
             if action is Action.KILL:
-                self.link.send_rotors(np.zeros(4), time.monotonic_ns())
+                self.link.send_rotors(np.zeros(4), self.now_ns())
                 self.link.disarm(force=True)
                 if cmd is not None:
-                    self.kill_latency_ns.append(time.monotonic_ns() - cmd.stamp_ns)
+                    self.kill_latency_ns.append(self.now_ns() - cmd.stamp_ns)
             elif action is Action.ARM:
                 self.ctrl.reset()
                 self.link.arm()
             elif action is Action.DISARM:
-                self.link.send_rotors(np.zeros(4), time.monotonic_ns())
+                self.link.send_rotors(np.zeros(4), self.now_ns())
                 self.link.disarm()
 
     def _view(self, now: int) -> EstimateView:
@@ -216,7 +256,7 @@ class OnboardNode:
             return None
         if sp.motors is Motors.IDLE:
             self.link.send_rotors(np.full(4, self.cfg.safety.idle_command), now)
-            return time.monotonic_ns()
+            return self.now_ns()
         rotors = self.ctrl.command(self.est.p, self.est.v, self.est.q, sp.p, sp.v, sp.a, sp.j, sp.yaw, dt,
                                    sp.position_feedback)
         if self.sup.flags & P.StateFlag.FC_LINK_LOST:
@@ -226,7 +266,7 @@ class OnboardNode:
         else:
             self.link.send_rotors(rotors / self.vehicle.omega_max_radps, now)
         self.controls += 1
-        return time.monotonic_ns()
+        return self.now_ns()
 
     def _publish_state(self, now: int) -> None:
         est = self.est
@@ -235,6 +275,8 @@ class OnboardNode:
             flags |= P.StateFlag.ESTIMATE_FRESH
         if est.diverged:
             flags |= P.StateFlag.DIVERGED
+        if self.clock.synced:
+            flags |= P.StateFlag.CLOCK_SYNCED
         if est.initialized:
             p, v, q = est.p, est.v, est.q
             omega = self.ctrl.omega_f
@@ -247,8 +289,8 @@ class OnboardNode:
         if not (np.isfinite(p).all() and np.isfinite(v).all() and np.isfinite(q).all()):
             return
         self._state_seq += 1
-        msg = P.StateEstimate(now, p, v, a, q, omega, std, self.sup.mode, flags, self.sup.last_command_seq,
-                              self.sup.last_command_result, self._state_seq)
+        msg = P.StateEstimate(self.clock.to_ground(now), p, v, a, q, omega, std, self.sup.mode, flags,
+                              self.sup.last_command_seq, self.sup.last_command_result, self._state_seq)
         self._state_pub.put(msg.encode())
 
     def request_stop(self) -> None:
@@ -299,7 +341,8 @@ class OnboardNode:
             "pose_fusion_ms": _pct(self.pose_fusion_ns),
             "reference_latency_ms": _pct(self.reference_latency_ns),
             "kill_to_command_ms": _pct(self.kill_latency_ns),
-            "kill_arrivals_ns": self.kill_arrivals_ns,
+            "kill_arrivals_ns": self.kill_arrivals_ns,       # the ground clock: comparable with the emulator's
+            "clock_sync": {**self.clock.metrics(), "unsynced_drops": dict(self.unsynced_drops)},
             "estimator": dict(self.est.counts),        # since the last reset
             "estimator_resets": self.estimator_resets,
             "rejected_messages": {k: dict(d.rejected) for k, d in self._decoders.items()},

@@ -2,9 +2,12 @@
 per message, each a compact, versioned, little-endian binary encoding (``struct``).
 
 Every message is ``header | body``. The header (16 bytes) is ``version u8, type u8, reserved u16, seq u32,
-stamp_ns i64``: ``stamp_ns`` is the time the message's content refers to, integer nanoseconds of the sender's
-clock (``time.monotonic_ns()`` on one machine: every process of a HIL race shares it). Bodies are float32
-vectors in the stack's conventions (world ENU, body FLU, quaternions (w, x, y, z), SI units).
+stamp_ns i64``: ``stamp_ns`` is the time the message's content refers to, integer nanoseconds of the **ground
+clock**: ``time.monotonic_ns()`` of the ground computer, which runs the groundstation and the mocap (in HIL every
+process shares one machine's clock). A drone computer keeps its own clock and converts at its boundary, by the
+offset it measures with :class:`ClockSync` exchanges (``onboard.clock_sync``); only ``ClockSync`` carries the
+drone's own time. Bodies are float32 vectors in the stack's conventions (world ENU, body FLU, quaternions
+(w, x, y, z), SI units).
 
 Decoding is strict: a wrong size, version or type, a NaN or infinity, or a value out of its documented range
 raises :class:`ProtocolError` with the reason; :class:`Decoder` turns that into ``None`` and a count per reason,
@@ -17,6 +20,8 @@ Keys (``<drone>``/``<body>``: ``[a-z0-9_-]+``)::
     race/<drone>/reference     Reference       planner -> drone                on every plan
     race/<drone>/command       Command         groundstation -> drone          on demand
     race/<drone>/alive         liveliness token of the drone's onboard process
+    race/<drone>/clock/request ClockSync       drone -> groundstation          10 Hz (clock synchronisation)
+    race/<drone>/clock/reply   ClockSync       groundstation -> drone          one per request
     race/referee/roles         Roles           referee -> planners, recorder   100 Hz
     race/referee/events        RaceEventMsg    referee -> everyone             on events
     sim/<drone>/truth          SimTruth        emulator -> tests, recorder     100 Hz (HIL only)
@@ -72,6 +77,7 @@ class MsgType(enum.IntEnum):
     SIM_TRUTH = 7
     SIM_EVENT = 8
     SIM_FAULT = 9
+    CLOCK_SYNC = 10
 
 
 # ------------------------------------------------------------------------------------------------ keys
@@ -101,6 +107,15 @@ def alive_key(drone: str) -> str:
     return f"race/{check_name(drone)}/alive"
 
 
+def clock_request_key(drone: str) -> str:
+    return f"race/{check_name(drone)}/clock/request"
+
+
+def clock_reply_key(drone: str) -> str:
+    return f"race/{check_name(drone)}/clock/reply"
+
+
+CLOCK_REQUEST_PATTERN = "race/*/clock/request"
 ROLES_KEY = "race/referee/roles"
 EVENTS_KEY = "race/referee/events"
 ALIVE_PATTERN = "race/*/alive"
@@ -221,6 +236,7 @@ class StateFlag(enum.IntFlag):
     AIRBORNE = 64
     CRASHED = 128           # the flight controller reported a crash
     FC_LINK_LOST = 256      # airborne and nothing heard from the flight controller for fc_link_timeout_s
+    CLOCK_SYNCED = 512      # the drone knows its clock's offset to the ground clock: its stamps are the ground's
 
 
 class CommandResult(enum.IntEnum):
@@ -233,9 +249,10 @@ class CommandResult(enum.IntEnum):
 
 @dataclass(frozen=True)
 class StateEstimate:
-    """A drone's estimate at ``stamp_ns`` (drone clock): p m, v m/s, a m/s^2 (world ENU, low-passed),
-    q (w, x, y, z) FLU -> ENU, ``omega`` rad/s body FLU; ``pos_std_m`` the position standard deviation
-    (root of the covariance trace); mode, flags, and the last command's sequence number and result."""
+    """A drone's estimate at ``stamp_ns`` (the ground clock once ``CLOCK_SYNCED`` is set, the drone's before):
+    p m, v m/s, a m/s^2 (world ENU, low-passed), q (w, x, y, z) FLU -> ENU, ``omega`` rad/s body FLU;
+    ``pos_std_m`` the position standard deviation (root of the covariance trace); mode, flags, and the last
+    command's sequence number and result."""
 
     stamp_ns: int
     p: np.ndarray
@@ -617,6 +634,42 @@ class SimFault:
             return cls(stamp, FaultKind(kind), float(duration), seq)
         except ValueError:
             raise ProtocolError("range", f"fault kind {kind}") from None
+
+
+@dataclass(frozen=True)
+class ClockSync:
+    """One clock-synchronisation exchange, NTP's four times: the drone sends a request at ``stamp_ns`` (t0, **the
+    drone's clock**); the groundstation replies with the same ``stamp_ns`` and ``seq``, the request's receipt
+    ``received_ns`` (t1) and the reply's send time ``sent_ns`` (t2), both on the ground clock. A request has
+    ``reply`` False and both ground times 0."""
+
+    stamp_ns: int
+    received_ns: int = 0
+    sent_ns: int = 0
+    reply: bool = False
+    seq: int = 0
+
+    _BODY = struct.Struct("<qqB")
+
+    def encode(self) -> bytes:
+        return _header(MsgType.CLOCK_SYNC, self.seq, self.stamp_ns) + self._BODY.pack(
+            self.received_ns, self.sent_ns, int(self.reply))
+
+    @classmethod
+    def decode(cls, buf: bytes) -> ClockSync:
+        seq, stamp, body = _split(buf, MsgType.CLOCK_SYNC)
+        received, sent, reply = _fixed(body, cls._BODY, "clock sync")
+        if reply not in (0, 1):
+            raise ProtocolError("range", f"clock sync kind {reply}")
+        if reply and sent < received:
+            raise ProtocolError("range", f"clock sync reply sent ({sent}) before its request arrived ({received})")
+        if not reply and (received or sent):
+            raise ProtocolError("content", "a clock sync request carries no ground times")
+        return cls(stamp, received, sent, bool(reply), seq)
+
+    def answer(self, received_ns: int, sent_ns: int) -> ClockSync:
+        """The reply to this request."""
+        return ClockSync(self.stamp_ns, received_ns, sent_ns, True, self.seq)
 
 
 class Decoder:

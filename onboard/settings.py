@@ -182,13 +182,36 @@ class LinkSettings:
 
 
 @dataclass(frozen=True)
+class ClockSyncSettings:
+    """The drone clock's offset to the ground clock (:mod:`onboard.clock_sync`)."""
+
+    rate_hz: float          # requests per second
+    window: int             # the estimate: the shortest round trip among this many last exchanges
+    min_samples: int        # exchanges before the drone counts as synchronised (and fuses poses, takes references)
+    max_rtt_s: float        # an exchange with a longer round trip is not used (its error bound is rtt / 2)
+
+    def __post_init__(self):
+        require(0 < self.rate_hz <= 100, "rate_hz", "must be in (0, 100]")
+        require(self.window >= 1, "window", "must be at least 1")
+        require(1 <= self.min_samples <= self.window, "min_samples", "must be in 1..window")
+        require(0 < self.max_rtt_s <= 1.0, "max_rtt_s", "must be in (0, 1] s")
+
+
+@dataclass(frozen=True)
 class OnboardConfig:
     vehicle: str
     loop: LoopSettings
     link: LinkSettings
+    clock_sync: ClockSyncSettings
     estimator: EstimatorSettings
     controller: ControllerSettings
     safety: SafetySettings
+
+    def __post_init__(self):
+        # a synchronised clock is off by up to half the round trip; a pose whose converted stamp lands further
+        # ahead of its arrival than max_pose_lead_s is rejected, so a looser bound would refuse every pose
+        require(self.clock_sync.max_rtt_s / 2 <= self.estimator.max_pose_lead_s, "clock_sync.max_rtt_s",
+                f"must be at most twice estimator.max_pose_lead_s ({self.estimator.max_pose_lead_s} s)")
 
 
 def load_onboard_config(path: str | Path | None = None) -> OnboardConfig:

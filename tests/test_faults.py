@@ -78,6 +78,8 @@ def test_malformed_flood_on_every_key_while_hovering(tmp_path):
                                                              P.StateFlag(0)).encode()),
         P.sim_truth_key("d0"): (P.SimTruth, P.SimTruth(1, z3, z3, q, z3, np.zeros(4), P.TruthFlag(0)).encode()),
         P.sim_event_key("d0"): (P.SimEvent, P.SimEvent(1, P.SimEventKind.ARMED, 0.0, "x").encode()),
+        P.clock_request_key("d0"): (P.ClockSync, P.ClockSync(1, seq=1).encode()),
+        P.clock_reply_key("d0"): (P.ClockSync, P.ClockSync(1, 5, 9, True, 1).encode()),
     }
     payloads = {key: _malformed(rng, cls, buf, n) for key, (cls, buf) in valid.items()}
     with hil(tmp_path) as (link, group, session):
@@ -98,7 +100,7 @@ def test_malformed_flood_on_every_key_while_hovering(tmp_path):
         print(f"{n * len(pubs)} malformed messages in {flood_s:.1f} s; hover error max {err.max() * 100:.1f} cm")
         assert link.state["d0"].mode is P.FlightMode.HOVER and err.max() < 0.05, link.state["d0"]
         # the groundstation's own decoders (state, truth, event) rejected and counted every one
-        for name in ("state", "truth", "event"):
+        for name in ("state", "truth", "event", "clock"):
             assert link._decoders[name].rejected_total == n, name
         assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
         _land_softly(link, "d0")
@@ -106,7 +108,7 @@ def test_malformed_flood_on_every_key_while_hovering(tmp_path):
             group.stop(child)                  # metrics are written on exit
     onboard = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())["rejected_messages"]
     emulator = json.loads((tmp_path / "emulator-metrics.json").read_text())
-    assert {k: sum(v.values()) for k, v in onboard.items()} == {"pose": n, "reference": n, "command": n}
+    assert {k: sum(v.values()) for k, v in onboard.items()} == {"pose": n, "reference": n, "command": n, "clock": n}
     assert sum(emulator["fault_rejected"].values()) == n
     assert not _events(link, "d0", P.SimEventKind.CRASH)
 

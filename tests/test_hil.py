@@ -56,7 +56,8 @@ def _pids_left_after(text: str, timeout_s: float = 5.0) -> list[int]:
 
 
 @contextlib.contextmanager
-def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_latency_s: float | None = None):
+def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_latency_s: float | None = None,
+        clock_offsets_s: dict[str, float] | None = None, time_server: bool = True, wait_fresh: bool = True):
     group = ProcessGroup(tmp_path / "logs", stop_timeout_s=3.0)
     mesh = Mesh()
     listen, connect = mesh.next()
@@ -65,10 +66,11 @@ def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_
     link = None
     try:
         start_hil(group, mesh, [DronePlacement(d, pad) for d, pad in drones], seed, metrics_dir=tmp_path,
-                  mocap_latency_s=mocap_latency_s)
-        link = DroneLink(session, names, record_truth=True)
+                  mocap_latency_s=mocap_latency_s, clock_offsets_s=clock_offsets_s)
+        link = DroneLink(session, names, record_truth=True, time_server=time_server)
         link.wait_alive(names, 60)
-        link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "fresh estimates")
+        if wait_fresh:
+            link.wait_states(lambda s: s.has(P.StateFlag.ESTIMATE_FRESH), 30, "fresh estimates")
         yield link, group, session
     finally:
         if link is not None:
@@ -105,8 +107,9 @@ def _land_softly(link: DroneLink, drone: str) -> None:
 
 
 def test_the_groundstation_refuses_drones_on_another_clock():
-    """Real Zenoh on loopback: a drone whose state stamps are 5 s off this machine's clock (another computer's
-    monotonic clock) fails the clock check, naming it; one on this clock passes."""
+    """Real Zenoh on loopback: a drone that says it is synchronised but whose state stamps are 5 s off this
+    machine's clock (a mocap on another computer's clock) fails the clock check, naming it; one on this clock
+    passes; one that does not say it is synchronised fails as such."""
     mesh = Mesh()
     gs_listen, gs_connect = mesh.next()
     d_listen, d_connect = mesh.next()
@@ -120,7 +123,7 @@ def test_the_groundstation_refuses_drones_on_another_clock():
         while time.monotonic() < deadline and any(g is None for g in link.clock_gap_ns.values()):
             for d, skew in (("d0", 0), ("d1", 5_000_000_000)):
                 state = P.StateEstimate(time.monotonic_ns() + skew, z, z, z, np.array([1.0, 0, 0, 0]), z, 0.01,
-                                        P.FlightMode.HOVER, P.StateFlag.ESTIMATE_FRESH)
+                                        P.FlightMode.HOVER, P.StateFlag.ESTIMATE_FRESH | P.StateFlag.CLOCK_SYNCED)
                 pubs[d].put(state.encode())
             time.sleep(0.01)
         with pytest.raises(RuntimeError, match=r"clock mismatch: .*d1 -(4\.99|5\.00)\d s") as err:
@@ -128,10 +131,64 @@ def test_the_groundstation_refuses_drones_on_another_clock():
         assert "d0" not in str(err.value).split("differ")[0]
         link.clock_gap_ns["d1"] = link.clock_gap_ns["d0"]
         link.check_clocks(0.1)
+        unsynced = P.StateEstimate(time.monotonic_ns(), z, z, z, np.array([1.0, 0, 0, 0]), z, 0.01,
+                                   P.FlightMode.HOVER, P.StateFlag.ESTIMATE_FRESH)
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and "d1" not in link.unsynced():
+            pubs["d1"].put(unsynced.encode())
+            time.sleep(0.01)
+        with pytest.raises(RuntimeError, match=r"clock not synchronised: d1 did not"):
+            link.check_clocks(0.1)
     finally:
         link.close()
         drone.close()
         gs.close()
+
+
+def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
+    """A drone computer whose clock is 3.7 s ahead of the ground's (``onboard run --clock-offset-s``): it measures
+    the offset against the groundstation's time server, fuses the mocap's ground-clock stamps, arms, takes off
+    and hovers within 5 cm; its state stamps are the ground clock's (the gap at receipt is the transport's
+    alone, independent of the 3.7 s), and its measured offset is the true one within its round trip / 2."""
+    offset = 3.7
+    with hil(tmp_path, clock_offsets_s={"d0": offset}) as (link, group, _):
+        assert link.clock_replies > 0
+        _take_off(link, "d0", 1.0)
+        time.sleep(1.0)
+        k = len(link.truth_log["d0"])
+        time.sleep(2.0)
+        _, p = _truth_since(link, "d0", k)
+        assert len(p) > 150
+        assert np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1).max() < 0.05
+        assert 0 <= link.clock_gap_ns["d0"] * 1e-9 < 0.005
+        link.check_clocks(0.1)
+        assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
+        _land_softly(link, "d0")
+        group.stop(next(c for c in group.children if c.name == "onboard-d0"))
+        sync = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())["clock_sync"]
+    print(f"clock sync: offset {sync['offset_ms']:.4f} ms (true {-offset * 1e3:.1f}), best round trip "
+          f"{sync['rtt_ms']:.4f} ms, {sync['replies']} replies")
+    assert sync["synced"] and sync["replies"] >= 30
+    # ground - drone = -3.7 s, off by at most half the best round trip (loopback: well under a millisecond)
+    assert abs(sync["offset_ms"] + offset * 1e3) <= sync["rtt_ms"] / 2 + 1e-6
+    assert sync["rtt_ms"] < 5.0
+
+
+def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
+    """Without the time server's replies the drone fuses no mocap pose (their ground-clock stamps mean nothing to
+    it): no fresh estimate, no CLOCK_SYNCED, ARM refused; a kill still acts."""
+    with hil(tmp_path, clock_offsets_s={"d0": 3.7}, time_server=False, wait_fresh=False) as (link, group, _):
+        time.sleep(1.5)
+        state = link.state["d0"]
+        assert state is not None and not state.has(P.StateFlag.CLOCK_SYNCED)
+        assert not state.has(P.StateFlag.ESTIMATE_FRESH)
+        assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.REJECTED_NO_ESTIMATE
+        assert link.command("d0", P.CommandKind.KILL) is P.CommandResult.ACCEPTED
+        with pytest.raises(RuntimeError, match="clock not synchronised: d0"):
+            link.check_clocks(0.1)
+        group.stop(next(c for c in group.children if c.name == "onboard-d0"))
+        metrics = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())
+    assert metrics["clock_sync"]["unsynced_drops"]["pose"] > 100 and metrics["estimator"]["fused"] == 0
 
 
 def test_hover_holds_within_5_cm(tmp_path):

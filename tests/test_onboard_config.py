@@ -69,6 +69,11 @@ def test_errors_name_file_field_and_reason(tmp_path):
         load(OnboardConfig, bad)
     assert info.value.file == str(bad) and info.value.field == "safety.land_speed_mps"
     assert "a touchdown at 1 m/s is a crash" in info.value.reason
+    # across sections: a clock synchronisation looser than the pose-lead tolerance would refuse every pose
+    bad.write_text(open("configs/onboard.yaml").read().replace("max_rtt_s: 0.01 ", "max_rtt_s: 0.05 "))
+    with pytest.raises(ConfigError) as info:
+        load(OnboardConfig, bad)
+    assert info.value.field == "clock_sync.max_rtt_s" and "max_pose_lead_s" in info.value.reason
 
 
 def test_shipped_configs_load():

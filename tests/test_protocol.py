@@ -37,6 +37,8 @@ def _messages():
                      P.TruthFlag.ARMED, 2)
     yield P.SimEvent(3, P.SimEventKind.CRASH, 2.5, "touchdown at 2.50 m/s", 8)
     yield P.SimFault(4, P.FaultKind.MOCAP_OUTAGE, 0.5, 1)
+    yield P.ClockSync(-5_000_000_123, seq=12)                                       # a request (drone clock)
+    yield P.ClockSync(-5_000_000_123, 10**12, 10**12 + 40_000, True, 12)            # its reply
 
 
 def _same(a, b):
@@ -144,3 +146,15 @@ def test_reference_from_a_plan_samples_as_the_plan():
     p_end, _v_end, _, j_end = ref.sample(10.0)   # past the end: the final state, no jerk
     np.testing.assert_allclose(p_end, states[-1, 0:3], atol=1e-5)
     assert not j_end.any() and ref.t_end_ns == 5_000_000_000
+
+
+def test_clock_sync_messages_are_checked():
+    request = P.ClockSync(77, seq=3)
+    reply = request.answer(1_000, 2_000)
+    assert (reply.stamp_ns, reply.seq, reply.received_ns, reply.sent_ns, reply.reply) == (77, 3, 1_000, 2_000, True)
+    dec = P.Decoder(P.ClockSync)
+    assert dec(P.ClockSync(77, 2_000, 1_000, True, 3).encode()) is None          # sent before it was received
+    assert dec(P.ClockSync(77, 1_000, 2_000, False, 3).encode()) is None         # a request with ground times
+    assert dec(reply.encode()[:-1] + b"\x02") is None                            # neither request nor reply
+    assert dec.rejected["range"] == 2 and dec.rejected["content"] == 1
+    assert P.clock_request_key("d0") == "race/d0/clock/request" and P.clock_reply_key("d0") == "race/d0/clock/reply"

@@ -13,10 +13,11 @@ peer config (``configs/zenoh/peer.json5``: peer mode, no multicast scouting, no 
   connecting, ``enable_mtls`` (a peer must present a certificate of this CA) and ``verify_name_on_connect``;
   plus ``access_control`` (:func:`access_control`): deny by default; every node of the race may subscribe and
   send, but a node accepts a put or a liveliness token from a peer only where the peer's certificate common
-  name has that role: only the groundstation puts ``race/<d>/command``, ``sim/<d>/fault`` and
-  ``race/referee/*``; only ``planner-<d>`` puts ``race/<d>/reference``; only drone ``<d>`` puts
-  ``race/<d>/state`` and holds ``race/<d>/alive``; only the emulator (or the mocap bridge) puts ``mocap/**``
-  and ``sim/<d>/truth|event``. Endpoints become ``tls/HOST:PORT``.
+  name has that role: only the groundstation puts ``race/<d>/command``, ``sim/<d>/fault``,
+  ``race/<d>/clock/reply`` and ``race/referee/*``; only ``planner-<d>`` puts ``race/<d>/reference``; only drone
+  ``<d>`` puts ``race/<d>/state`` and ``race/<d>/clock/request`` and holds ``race/<d>/alive``; only the
+  emulator (or the mocap bridge) puts ``mocap/**`` and ``sim/<d>/truth|event``. Endpoints become
+  ``tls/HOST:PORT``.
 
 Without ``--tls``: user/password authentication (``transport.auth.usrpwd``), ``credentials.txt`` the
 dictionary. A stranger gets no session; but Zenoh's usrpwd authenticates only the side that connects (the
@@ -69,12 +70,13 @@ def role_keys(drones: list[str]) -> dict[str, dict[str, list[str]]]:
     drones = [P.check_name(d) for d in drones]
     roles = {
         "groundstation": {"put": [*(P.command_key(d) for d in drones), *(P.sim_fault_key(d) for d in drones),
-                                  P.ROLES_KEY, P.EVENTS_KEY], "liveliness_token": []},
+                                  *(P.clock_reply_key(d) for d in drones), P.ROLES_KEY, P.EVENTS_KEY],
+                          "liveliness_token": []},
         "emulator": {"put": ["mocap/**", *(P.sim_truth_key(d) for d in drones),
                              *(P.sim_event_key(d) for d in drones)], "liveliness_token": []},
     }
     for d in drones:
-        roles[d] = {"put": [P.state_key(d)], "liveliness_token": [P.alive_key(d)]}
+        roles[d] = {"put": [P.state_key(d), P.clock_request_key(d)], "liveliness_token": [P.alive_key(d)]}
         roles[f"planner-{d}"] = {"put": [P.reference_key(d)], "liveliness_token": [P.alive_key(f"{d}-planner")]}
     return roles
 
