@@ -436,3 +436,37 @@ def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands
     assert result["hil"]["landed"] == {"d0": False}         # it could not see the landing ...
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]  # ... it was soft
     assert not _pids_left_after(str(tmp_path))              # the planners' parent-death signal
+
+
+def test_a_live_race_of_drones_on_clocks_of_their_own_completes_with_a_verdict(tmp_path):
+    """``groundstation race --world live`` against two drones whose computers run on clocks 3.7 s ahead of and
+    12.3 s behind the ground's (``onboard run --clock-offset-s``), started by the test as if they were real:
+    each synchronises with the groundstation's time server, and the race runs to a verdict, both drones landed,
+    no crash. (Without the synchronisation their poses would be rejected and nothing would arm.)"""
+    from planners.track import load_track
+    from sim_hil.fast_world import start_grid
+    from sim_hil.world_config import load_world_config
+
+    grid = start_grid(load_track("lemniscate"), load_world_config().start, np.random.default_rng(3), 2, False)
+    pads = [DronePlacement(d, (float(s[0]), float(s[1]), 0.0)) for d, s in zip(("d0", "d1"), grid.states[:, 0:3],
+                                                                              strict=True)]
+    group = ProcessGroup(tmp_path / "drones", stop_timeout_s=3.0)
+    mesh = Mesh()
+    out = tmp_path / "race"
+    try:
+        start_hil(group, mesh, pads, 0, metrics_dir=tmp_path, clock_offsets_s={"d0": 3.7, "d1": -12.3})
+        args = [sys.executable, "-m", "groundstation.cli", "race", "--world", "live", "--players", "mpc_cvel",
+                "mpc_sopt", "--laps", "1", "--seed", "3", "--drones", "d0", "d1", "--out", str(out), "--quiet"]
+        for e in mesh.endpoints:
+            args += ["--zenoh-connect", e]
+        proc = subprocess.run(args, capture_output=True, text=True, timeout=240)
+        assert proc.returncode == 0, proc.stderr[-3000:]
+    finally:
+        group.stop_all()
+    result = json.loads((out / "result.json").read_text())
+    assert result["world"] == "live" and result["reason"] and any(e["kind"] == "finish" for e in result["events"])
+    assert result["hil"]["crashes"] == {} and all(result["hil"]["landed"].values())
+    for d, offset in (("d0", 3.7), ("d1", -12.3)):
+        sync = json.loads((tmp_path / f"onboard-{d}-metrics.json").read_text())["clock_sync"]
+        assert sync["synced"] and abs(sync["offset_ms"] + offset * 1e3) <= sync["rtt_ms"] / 2 + 1e-6, sync
+    assert not _pids_left_after(str(tmp_path)), "a process of this test is still running"
