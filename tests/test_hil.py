@@ -92,6 +92,15 @@ def _truth_since(link: DroneLink, drone: str, k: int) -> tuple[np.ndarray, np.nd
     return np.array([m.stamp_ns for m in log]), np.array([m.p for m in log])
 
 
+def _hover_error(link: DroneLink, drone: str, at, settle_s: float, hold_s: float) -> tuple[int, float]:
+    """After ``settle_s``, the truth's samples over ``hold_s`` and their largest distance (m) from ``at``."""
+    time.sleep(settle_s)
+    k = len(link.truth_log[drone])
+    time.sleep(hold_s)
+    _, p = _truth_since(link, drone, k)
+    return len(p), float(np.linalg.norm(p - np.asarray(at, dtype=float), axis=1).max())
+
+
 def _events(link: DroneLink, drone: str, kind: P.SimEventKind) -> list[P.SimEvent]:
     return [e for e in link.events[drone] if e.kind is kind]
 
@@ -154,12 +163,8 @@ def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
     with hil(tmp_path, clock_offsets_s={"d0": offset}) as (link, group, _):
         assert link.clock_replies > 0
         _take_off(link, "d0", 1.0)
-        time.sleep(1.0)
-        k = len(link.truth_log["d0"])
-        time.sleep(2.0)
-        _, p = _truth_since(link, "d0", k)
-        assert len(p) > 150
-        assert np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1).max() < 0.05
+        n, err = _hover_error(link, "d0", (0.0, 0.0, 1.0), 1.0, 2.0)
+        assert n > 150 and err < 0.05
         assert 0 <= link.clock_gap_ns["d0"] * 1e-9 < 0.005
         link.check_clocks(0.1)
         assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
@@ -194,13 +199,8 @@ def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
 def test_hover_holds_within_5_cm(tmp_path):
     with hil(tmp_path) as (link, _, _):
         _take_off(link, "d0", 1.0)
-        time.sleep(1.0)
-        k = len(link.truth_log["d0"])
-        time.sleep(3.0)
-        _, p = _truth_since(link, "d0", k)
-        assert len(p) > 200
-        err = np.linalg.norm(p - np.array([0.0, 0.0, 1.0]), axis=1)
-        assert err.max() < 0.05
+        n, err = _hover_error(link, "d0", (0.0, 0.0, 1.0), 1.0, 3.0)
+        assert n > 200 and err < 0.05
         assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
         _land_softly(link, "d0")
 
