@@ -91,6 +91,7 @@ class PlannerNode:
         self._subs = [session.declare_subscriber(P.state_key(d), self._on_state(d)) for d in self.drones]
         self._subs.append(session.declare_subscriber(P.ROLES_KEY, self._on_roles))
         self._pub = P.reliable_publisher(session, P.reference_key(self.ego))
+        self._restamp = P.restamp
         self.solve_times: list[float] = []
         self.cpu_times: list[float] = []
         self.iterations: list[int] = []
@@ -178,7 +179,8 @@ class PlannerNode:
 
     def _publish(self, plan, race_t0_ns: int) -> None:
         self._seq += 1
-        self._pub.put(reference_of(plan, race_t0_ns, time.monotonic_ns(), self._seq).encode())
+        # stamped at its publication, after the encoding (the reference's latency is then the transport's)
+        self._pub.put(self._restamp(reference_of(plan, race_t0_ns, 0, self._seq).encode(), time.monotonic_ns()))
         self.published += 1
 
     def metrics(self) -> dict:

@@ -143,6 +143,17 @@ def _header(msg_type: MsgType, seq: int, stamp_ns: int) -> bytes:
     return HEADER.pack(PROTOCOL_VERSION, msg_type, 0, seq & 0xFFFFFFFF, stamp_ns)
 
 
+_STAMP = struct.Struct("<q")
+_STAMP_OFFSET = 8            # the header's stamp_ns follows version, type, reserved and seq
+
+
+def restamp(buf: bytes, stamp_ns: int) -> bytes:
+    """An encoded message with its header's ``stamp_ns`` replaced. For a message whose stamp is its publication
+    time (a reference): stamp it after encoding, just before the put, so that the encoding's ~0.1 ms is not
+    counted as transport."""
+    return buf[:_STAMP_OFFSET] + _STAMP.pack(stamp_ns) + buf[_STAMP_OFFSET + _STAMP.size:]
+
+
 def _split(buf: bytes, msg_type: MsgType) -> tuple[int, int, memoryview]:
     if len(buf) < HEADER.size:
         raise ProtocolError("size", f"{len(buf)} bytes is shorter than the {HEADER.size}-byte header")

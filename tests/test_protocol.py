@@ -158,3 +158,11 @@ def test_clock_sync_messages_are_checked():
     assert dec(reply.encode()[:-1] + b"\x02") is None                            # neither request nor reply
     assert dec.rejected["range"] == 2 and dec.rejected["content"] == 1
     assert P.clock_request_key("d0") == "race/d0/clock/request" and P.clock_reply_key("d0") == "race/d0/clock/reply"
+
+
+@pytest.mark.parametrize("msg", list(_messages()), ids=lambda m: type(m).__name__)
+def test_restamp_replaces_only_the_stamp(msg):
+    buf = P.restamp(msg.encode(), 987_654_321_012)
+    out = type(msg).decode(buf)
+    assert out.stamp_ns == 987_654_321_012 and len(buf) == len(msg.encode())
+    _same(type(msg)(**{**{k: getattr(msg, k) for k in msg.__dataclass_fields__}, "stamp_ns": out.stamp_ns}), out)

@@ -123,7 +123,7 @@ def bench_onboard(seconds: float, mocap_latency_s: float, speed: float, work: Pa
         wall0 = time.monotonic()
         while time.monotonic() - wall0 < seconds:
             t_from = (time.monotonic_ns() - t0) * 1e-9
-            pub.put(_circle_reference(t0, t_from, 2.0, 1.0, speed, 1.0).encode())
+            pub.put(P.restamp(_circle_reference(t0, t_from, 2.0, 1.0, speed, 1.0).encode(), time.monotonic_ns()))
             time.sleep(0.05)
             if link.state["d0"].mode is not P.FlightMode.TRACKING and time.monotonic() - wall0 > 1.0:
                 raise RuntimeError(f"the drone left tracking: {link.state['d0'].mode.name} {link.state['d0'].flags!r}")
