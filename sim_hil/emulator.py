@@ -154,6 +154,13 @@ class Emulator:
                 now = time.monotonic_ns()
                 for fd in ready:
                     socks[fd].fc.receive(now)
+            else:
+                # Behind (catching up after a stall): read what the companions sent all the same. A flight
+                # controller reads its link continuously; one that judged its watchdog without reading would
+                # cut the motors of a drone whose commands are waiting in its socket, if catching up took longer
+                # than the watchdog's timeout (seen: both drones cut together on a loaded CI machine).
+                for d in self.drones:
+                    d.fc.receive(now)
             # Poses first: a frame due at a tick goes out before the flight controllers encode their sensor
             # messages, as a mocap system does not wait for the IMU.
             self._publish_due(now)
