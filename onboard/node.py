@@ -26,6 +26,7 @@ from __future__ import annotations
 import dataclasses
 import os
 import select
+import sys
 import time
 from collections import deque
 
@@ -40,6 +41,7 @@ from onboard.settings import OnboardConfig, VehicleModel
 from onboard.supervisor import Action, EstimateView, Motors, Supervisor
 
 _MAX_SAMPLES = 200_000
+_UNSYNCED_WARN_S = 5.0       # seconds of requests without a synchronised clock before the warning
 
 
 def _pct(values, scale: float = 1e-6) -> dict:
@@ -80,6 +82,7 @@ class OnboardNode:
         self._state_pub = P.fast_publisher(session, P.state_key(drone))
         self._clock_pub = P.fast_publisher(session, P.clock_request_key(drone))
         self.unsynced_drops = {"pose": 0, "reference": 0}   # refused before the clock offset was known
+        self._clock_reported = self._unsynced_warned = False
         self._token = session.liveliness().declare_token(P.alive_key(drone))
         self._state_seq = 0
         self._last_control_ns: int | None = None
@@ -173,6 +176,7 @@ class OnboardNode:
             if now >= next_sync:
                 next_sync = now + sync_period
                 self._clock_pub.put(self.clock.request(self.now_ns()).encode())
+                self._report_clock()
             if now >= next_heartbeat:
                 next_heartbeat = now + 1_000_000_000
                 self.link.heartbeat()
@@ -208,6 +212,23 @@ class OnboardNode:
                 self.reference_latency_ns.append(arrival - msg.stamp_ns)
                 self.sup.on_reference(msg, now)
         return triggered, poses
+
+    def _report_clock(self) -> None:
+        """One line on stderr when the clock synchronises, and one if it has not after ``_UNSYNCED_WARN_S``: the
+        operator at the drone computer learns why it does not arm."""
+        if self.clock.synced and not self._clock_reported:
+            self._clock_reported = True
+            print(f"onboard run: {self.drone}: clock synchronised with the ground clock: offset "
+                  f"{self.clock.offset_ns * 1e-6:+.3f} ms (best round trip {self.clock.rtt_ns * 1e-6:.3f} ms)",
+                  file=sys.stderr, flush=True)
+        elif (not self.clock.synced and not self._unsynced_warned
+              and self.clock.counts["requests"] >= _UNSYNCED_WARN_S * self.cfg.clock_sync.rate_hz):
+            self._unsynced_warned = True
+            c = self.clock.counts
+            print(f"onboard run: {self.drone}: warning: clock not synchronised after {_UNSYNCED_WARN_S:.0f} s "
+                  f"({c['requests']} requests on {P.clock_request_key(self.drone)}, {c['replies']} replies, "
+                  f"{c['slow']} too slow): no pose is fused and it will not arm until the groundstation answers",
+                  file=sys.stderr, flush=True)
 
     def _to_local(self, kind: str, msg):
         """A message's ground-clock times on this computer's clock."""

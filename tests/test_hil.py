@@ -9,6 +9,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -174,6 +175,9 @@ def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
     print(f"clock sync: offset {sync['offset_ms']:.4f} ms (true {-offset * 1e3:.1f}), best round trip "
           f"{sync['rtt_ms']:.4f} ms, {sync['replies']} replies")
     assert sync["synced"] and sync["replies"] >= 30
+    said = re.search(r"d0: clock synchronised with the ground clock: offset ([-+]\d+\.\d+) ms",
+                     (tmp_path / "logs" / "onboard-d0.log").read_text())
+    assert said and abs(float(said.group(1)) + offset * 1e3) < 5.0     # its first estimate, from 3 exchanges
     # ground - drone = -3.7 s, off by at most half the best round trip (loopback: well under a millisecond)
     assert abs(sync["offset_ms"] + offset * 1e3) <= sync["rtt_ms"] / 2 + 1e-6
     assert sync["rtt_ms"] < 5.0
@@ -183,7 +187,7 @@ def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
     """Without the time server's replies the drone fuses no mocap pose (their ground-clock stamps mean nothing to
     it): no fresh estimate, no CLOCK_SYNCED, ARM refused; a kill still acts."""
     with hil(tmp_path, clock_offsets_s={"d0": 3.7}, time_server=False, wait_fresh=False) as (link, group, _):
-        time.sleep(1.5)
+        time.sleep(5.5)                # the onboard's warning comes after 5 s of unanswered requests
         state = link.state["d0"]
         assert state is not None and not state.has(P.StateFlag.CLOCK_SYNCED)
         assert not state.has(P.StateFlag.ESTIMATE_FRESH)
@@ -194,6 +198,8 @@ def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
         group.stop(next(c for c in group.children if c.name == "onboard-d0"))
         metrics = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())
     assert metrics["clock_sync"]["unsynced_drops"]["pose"] > 100 and metrics["estimator"]["fused"] == 0
+    log = (tmp_path / "logs" / "onboard-d0.log").read_text()
+    assert "d0: warning: clock not synchronised after 5 s" in log and "0 replies" in log
 
 
 def test_hover_holds_within_5_cm(tmp_path):
