@@ -166,7 +166,8 @@ def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
         _take_off(link, "d0", 1.0)
         n, err = _hover_error(link, "d0", (0.0, 0.0, 1.0), 1.0, 2.0)
         assert n > 150 and err < 0.05
-        assert 0 <= link.clock_gap_ns["d0"] * 1e-9 < 0.005
+        # receipt - stamp: the transport plus the offset estimate's error (|error| <= rtt / 2), so not the 3.7 s
+        assert -0.001 < link.clock_gap_ns["d0"] * 1e-9 < 0.005
         link.check_clocks(0.1)
         assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
         _land_softly(link, "d0")
