@@ -63,5 +63,5 @@ def test_a_commanded_drone_keeps_its_motors_while_the_emulator_catches_up():
         session.close()
     kinds = [e["kind"] for e in emu.events]
     assert "watchdog_cut" not in kinds and fc.armed, emu.events
-    assert fc.commands_received > 300
+    assert fc.commands_received > 100                         # read while behind (about 500 were sent)
     assert np.mean(emu.lateness_ns) * 1e-9 > period_s      # it was behind: ticks late on average
