@@ -15,6 +15,7 @@ clock_sync:                          # the drone's clock against the ground cloc
   window: 50                         # the offset of the shortest round trip among the last 50 exchanges (5 s)
   min_samples: 3                     # until then no pose is fused and no reference taken: no arming
   max_rtt_s: 0.01                    # a longer round trip is not used: its error bound rtt / 2 must stay within estimator.max_pose_lead_s
+  rate_min_span_s: 2.0               # the clocks' rate difference (crystals, an NTP daemon's slewing) is fitted once the window spans 2 s
 estimator:
   accel_noise_std_mps2: 0.3          # process noise, per sample at the nominal rate (covers model error)
   gyro_noise_std_radps: 0.01

@@ -87,13 +87,17 @@ def start_emulator(group: ProcessGroup, mesh: Mesh, drones: list[DronePlacement]
 
 
 def start_onboard(group: ProcessGroup, mesh: Mesh, drone: str, fc_port: int, companion_port: int,
-                  config: str | Path | None = None, metrics_dir: Path | None = None, clock_offset_s: float = 0.0):
-    """``clock_offset_s``: the process runs on a clock this far from the machine's (a drone computer's own)."""
+                  config: str | Path | None = None, metrics_dir: Path | None = None, clock_offset_s: float = 0.0,
+                  clock_rate_ppm: float = 0.0):
+    """``clock_offset_s``, ``clock_rate_ppm``: the process runs on a clock this far from the machine's and this much
+    faster (a drone computer's own)."""
     listen, connect = mesh.next()
     args = ["run", "--drone", drone, "--fc-port", str(fc_port), "--port", str(companion_port),
             *Mesh.args(listen, connect), *mesh.config_args(drone)]
     if clock_offset_s:
         args += ["--clock-offset-s", repr(float(clock_offset_s))]
+    if clock_rate_ppm:
+        args += ["--clock-rate-ppm", repr(float(clock_rate_ppm))]
     if config is not None:
         args += ["--config", str(config)]
     if metrics_dir is not None:
@@ -104,9 +108,11 @@ def start_onboard(group: ProcessGroup, mesh: Mesh, drone: str, fc_port: int, com
 def start_hil(group: ProcessGroup, mesh: Mesh, drones: list[DronePlacement], seed: int = 0,
               emulator_config: str | Path | None = None, onboard_config: str | Path | None = None,
               metrics_dir: Path | None = None, mocap_latency_s: float | None = None,
-              clock_offsets_s: dict[str, float] | None = None) -> None:
-    """Emulator plus one onboard process per drone (``clock_offsets_s``: drones on clocks of their own)."""
+              clock_offsets_s: dict[str, float] | None = None,
+              clock_rates_ppm: dict[str, float] | None = None) -> None:
+    """Emulator plus one onboard process per drone (``clock_offsets_s``, ``clock_rates_ppm``: drones on clocks of
+    their own)."""
     mav = start_emulator(group, mesh, drones, seed, emulator_config, metrics_dir, mocap_latency_s)
     for d in drones:
         start_onboard(group, mesh, d.name, *mav[d.name], onboard_config, metrics_dir,
-                      (clock_offsets_s or {}).get(d.name, 0.0))
+                      (clock_offsets_s or {}).get(d.name, 0.0), (clock_rates_ppm or {}).get(d.name, 0.0))

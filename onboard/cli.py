@@ -32,6 +32,9 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--clock-offset-s", type=float, default=0.0, metavar="SECONDS",
                      help="testing: run this process on its monotonic clock plus SECONDS, as a drone computer with a "
                           "clock of its own (its offset to the ground clock is measured and corrected; default 0)")
+    run.add_argument("--clock-rate-ppm", type=float, default=0.0, metavar="PPM",
+                     help="testing: and that clock runs PPM parts per million faster than the monotonic clock (its "
+                          "rate difference to the ground clock is measured and corrected; default 0)")
     return parser
 
 
@@ -68,6 +71,8 @@ def main(argv: list[str] | None = None) -> int:
             return fail(f"--{name.replace('_', '-')} must be in 1024..65535")
     if not abs(args.clock_offset_s) <= 1e6:
         return fail("--clock-offset-s must be a finite number of seconds within +-1e6")
+    if not abs(args.clock_rate_ppm) <= 1e4:
+        return fail("--clock-rate-ppm must be a finite number within +-10000")
     # Zenoh's runtime threads (started with the session) and callback threads (started with each subscriber)
     # inherit the scheduling of the thread that creates them: create them at zenoh_thread_priority, then put
     # this (the loop's) thread at scheduling_priority.
@@ -92,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     except Exception as exc:  # zenoh raises its own error type for a bad config file
         link.close()
         return fail(f"Zenoh session: {exc}")
-    node = OnboardNode(args.drone, cfg, vehicle, link, session, round(args.clock_offset_s * 1e9))
+    node = OnboardNode(args.drone, cfg, vehicle, link, session, round(args.clock_offset_s * 1e9),
+                        args.clock_rate_ppm * 1e-6)
     warning = warning or set_realtime(loop_priority)
     if warning:
         print(f"onboard run: warning: {warning}", file=sys.stderr)

@@ -8,9 +8,10 @@ without waiting for the next IMU sample and a kill stops them within one control
 published at ``state_rate_hz`` with the mode and flags; a liveliness token ``race/<drone>/alive`` says the
 process is up.
 
-Clocks: the loop runs on this computer's ``time.monotonic_ns()`` (plus ``clock_offset_ns``, a test's stand-in for
-a drone computer whose clock has another origin); every stamp on the wire is the ground clock's. The node
-measures the offset (:mod:`onboard.clock_sync`, 10 Hz requests the groundstation answers) and converts at its
+Clocks: the loop runs on this computer's ``time.monotonic_ns()`` (plus ``clock_offset_ns`` and ``clock_rate``, a
+test's stand-in for a drone computer whose clock has another origin and rate); every stamp on the wire is the
+ground clock's. The node measures the offset and the rate difference (:mod:`onboard.clock_sync`, 10 Hz requests
+the groundstation answers) and converts at its
 boundary: a pose's capture time, a reference's times and a command's stamp in, the state's stamp out. Until the
 offset is known it fuses no pose and takes no reference, so its estimate is never fresh and it does not arm;
 commands (a kill above all) act at once, whatever the clock.
@@ -56,9 +57,11 @@ def _pct(values, scale: float = 1e-6) -> dict:
 
 class OnboardNode:
     def __init__(self, drone: str, cfg: OnboardConfig, vehicle: VehicleModel, link: FlightControllerLink,
-                 session, clock_offset_ns: int = 0):
+                 session, clock_offset_ns: int = 0, clock_rate: float = 0.0):
         self.drone = P.check_name(drone)
         self._clock_offset_ns = int(clock_offset_ns)
+        self._clock_rate = float(clock_rate)             # this clock runs (1 + clock_rate) times the machine's
+        self._clock_origin_ns = time.monotonic_ns()
         self.clock = ClockSyncEstimator(cfg.clock_sync)
         self.cfg = cfg
         self.vehicle = vehicle
@@ -123,7 +126,10 @@ class OnboardNode:
 
     def now_ns(self) -> int:
         """This computer's clock (the loop's time base), ns."""
-        return time.monotonic_ns() + self._clock_offset_ns
+        t = time.monotonic_ns()
+        if self._clock_rate:
+            t += round((t - self._clock_origin_ns) * self._clock_rate)
+        return t + self._clock_offset_ns
 
     # ------------------------------------------------------------------------------------------ loop
     def run(self) -> None:
@@ -194,7 +200,7 @@ class OnboardNode:
             if kind != "command" and not self.clock.synced:
                 self.unsynced_drops[kind] += 1
                 continue
-            msg = self._to_local(kind, msg)
+            msg = self._to_local(kind, msg, arrival)
             if kind == "command":
                 if msg.kind is P.CommandKind.KILL:
                     self.kill_arrivals_ns.append(self.clock.to_ground(arrival))
@@ -219,7 +225,8 @@ class OnboardNode:
         if self.clock.synced and not self._clock_reported:
             self._clock_reported = True
             print(f"onboard run: {self.drone}: clock synchronised with the ground clock: offset "
-                  f"{self.clock.offset_ns * 1e-6:+.3f} ms (best round trip {self.clock.rtt_ns * 1e-6:.3f} ms)",
+                  f"{self.clock.offset_ns * 1e-6:+.3f} ms (best round trip {self.clock.rtt_ns * 1e-6:.3f} ms; "
+                  f"the clocks' rate difference is fitted after {self.cfg.clock_sync.rate_min_span_s:g} s)",
                   file=sys.stderr, flush=True)
         elif (not self.clock.synced and not self._unsynced_warned
               and self.clock.counts["requests"] >= _UNSYNCED_WARN_S * self.cfg.clock_sync.rate_hz):
@@ -230,9 +237,10 @@ class OnboardNode:
                   f"{c['slow']} too slow): no pose is fused and it will not arm until the groundstation answers",
                   file=sys.stderr, flush=True)
 
-    def _to_local(self, kind: str, msg):
-        """A message's ground-clock times on this computer's clock."""
-        off = self.clock.offset_ns
+    def _to_local(self, kind: str, msg, arrival_ns: int):
+        """A message's ground-clock times on this computer's clock (at the offset of its arrival: its stamps are
+        within milliseconds of it, where the clocks' rate difference moves the offset by nanoseconds)."""
+        off = self.clock.offset_at(arrival_ns)
         if off == 0:
             return msg
         if kind == "pose":      # on the latency path: the constructor, not dataclasses.replace (~3x slower)
@@ -363,7 +371,7 @@ class OnboardNode:
             "reference_latency_ms": _pct(self.reference_latency_ns),
             "kill_to_command_ms": _pct(self.kill_latency_ns),
             "kill_arrivals_ns": self.kill_arrivals_ns,       # the ground clock: comparable with the emulator's
-            "clock_sync": {**self.clock.metrics(), "unsynced_drops": dict(self.unsynced_drops)},
+            "clock_sync": {**self.clock.metrics(self.now_ns()), "unsynced_drops": dict(self.unsynced_drops)},
             "estimator": dict(self.est.counts),        # since the last reset
             "estimator_resets": self.estimator_resets,
             "rejected_messages": {k: dict(d.rejected) for k, d in self._decoders.items()},

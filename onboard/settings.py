@@ -183,18 +183,21 @@ class LinkSettings:
 
 @dataclass(frozen=True)
 class ClockSyncSettings:
-    """The drone clock's offset to the ground clock (:mod:`onboard.clock_sync`)."""
+    """The drone clock's offset and rate difference to the ground clock (:mod:`onboard.clock_sync`)."""
 
     rate_hz: float          # requests per second
     window: int             # the estimate: the shortest round trip among this many last exchanges
     min_samples: int        # exchanges before the drone counts as synchronised (and fuses poses, takes references)
     max_rtt_s: float        # an exchange with a longer round trip is not used (its error bound is rtt / 2)
+    rate_min_span_s: float  # the window's exchanges span this long before the rate difference is fitted (0: never)
 
     def __post_init__(self):
         require(0 < self.rate_hz <= 100, "rate_hz", "must be in (0, 100]")
         require(self.window >= 1, "window", "must be at least 1")
         require(1 <= self.min_samples <= self.window, "min_samples", "must be in 1..window")
         require(0 < self.max_rtt_s <= 1.0, "max_rtt_s", "must be in (0, 1] s")
+        require(0 <= self.rate_min_span_s < self.window / self.rate_hz, "rate_min_span_s",
+                f"must be in [0, window / rate_hz = {self.window / self.rate_hz:g} s) (the window's span)")
 
 
 @dataclass(frozen=True)
