@@ -39,7 +39,7 @@ class DroneLink:
         self._seq = itertools.count(1)
         self._decoders = {"state": P.Decoder(P.StateEstimate), "truth": P.Decoder(P.SimTruth),
                           "event": P.Decoder(P.SimEvent), "clock": P.Decoder(P.ClockSync)}
-        self.clock_replies = 0
+        self.clock_answered: dict[str, int] = dict.fromkeys(self.drones, 0)   # the time server's replies per drone
         self._subs = []
         for d in self.drones:
             self._subs.append(session.declare_subscriber(P.state_key(d), self._on("state", d)))
@@ -86,7 +86,8 @@ class DroneLink:
             if msg is None or msg.reply:
                 return
             pub.put(msg.answer(received, time.monotonic_ns()).encode())
-            self.clock_replies += 1
+            with self._lock:
+                self.clock_answered[drone] += 1
         return callback
 
     def _on_alive(self, sample) -> None:
@@ -125,6 +126,21 @@ class DroneLink:
         with self._lock:
             return [d for d in self.drones if self.state[d] is None or not self.state[d].has(P.StateFlag.CLOCK_SYNCED)]
 
+    def clock_diagnosis(self, drones: list[str]) -> str:
+        """Why these drones are not synchronised, as far as this end can tell: whether their requests arrived."""
+        with self._lock:
+            answered = dict(self.clock_answered)
+        why = []
+        for d in drones:
+            if answered.get(d, 0) == 0:
+                why.append(f"{d}: none of its requests arrived here ({P.clock_request_key(d)}: is the time server on "
+                           "this computer, and may the drone publish there?)")
+            else:
+                why.append(f"{d}: {answered[d]} of its requests answered, so it found their round trips longer than "
+                           "its clock_sync.max_rtt_s (configs/onboard.yaml) or did not receive the replies "
+                           f"({P.clock_reply_key(d)}); its stderr says which")
+        return "; ".join(why)
+
     def check_clocks(self, max_gap_s: float) -> None:
         """Raise ``RuntimeError`` if a drone is not synchronised to this computer's clock, or its state stamps are
         further than ``max_gap_s`` from this clock at their receipt (best case over its synchronised states).
@@ -136,8 +152,7 @@ class DroneLink:
         unsynced = self.unsynced()
         if unsynced:
             raise RuntimeError(f"clock not synchronised: {', '.join(unsynced)} did not measure their clock's offset "
-                               "to this computer's (race/<drone>/clock/request unanswered or too slow; "
-                               "configs/onboard.yaml: clock_sync)")
+                               f"to this computer's ({self.clock_diagnosis(unsynced)})")
         with self._lock:
             gaps = dict(self.clock_gap_ns)
         off = {d: g * 1e-9 for d, g in gaps.items() if g is not None and abs(g * 1e-9) > max_gap_s}

@@ -154,7 +154,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             except TimeoutError as exc:
                 if unsynced := link.unsynced():   # a drone fuses no pose before it knows its clock's offset
                     raise TimeoutError(f"{exc}: {', '.join(unsynced)} never synchronised its clock with this "
-                                       "computer's (race/<drone>/clock/request unanswered)") from None
+                                       f"computer's ({link.clock_diagnosis(unsynced)})") from None
                 raise
             link.check_clocks(settings.max_clock_gap_s)  # before anything arms
             timings["startup_s"] = round(time.monotonic() - wall0, 3)

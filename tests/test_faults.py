@@ -438,6 +438,53 @@ def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands
     assert not _pids_left_after(str(tmp_path))              # the planners' parent-death signal
 
 
+def test_a_live_race_names_the_drone_that_never_synchronises_its_clock(tmp_path):
+    """``groundstation race --world live`` against two drones on clocks of their own, one of which can never
+    synchronise (its onboard config accepts no round trip: ``clock_sync.max_rtt_s`` 1 ns, as if every exchange
+    were too slow): that drone fuses no pose, so the startup times out before anything arms, the race fails with
+    exit code 1 naming that drone alone as never synchronised, and both drones stay on the ground."""
+    import yaml
+
+    from groundstation.hil_world import start_emulator, start_onboard
+    from onboard.config import CONFIG_DIR
+
+    cfg = yaml.safe_load((CONFIG_DIR / "onboard.yaml").read_text())
+    cfg["clock_sync"]["max_rtt_s"] = 1e-9
+    slow_sync = tmp_path / "onboard_slow_sync.yaml"
+    slow_sync.write_text(yaml.safe_dump(cfg))
+    hil_cfg = yaml.safe_load((CONFIG_DIR / "hil.yaml").read_text())
+    hil_cfg["groundstation"]["startup_timeout_s"] = 8.0
+    hil_path = tmp_path / "hil_short_startup.yaml"
+    hil_path.write_text(yaml.safe_dump(hil_cfg))
+    group = ProcessGroup(tmp_path / "drones", stop_timeout_s=3.0)
+    mesh = Mesh()
+    out = tmp_path / "race"
+    try:
+        pads = [DronePlacement("d0", (0.0, 0.0, 0.0)), DronePlacement("d1", (0.0, 2.0, 0.0))]
+        mav = start_emulator(group, mesh, pads, 0, hil_path, tmp_path)
+        start_onboard(group, mesh, "d0", *mav["d0"], None, tmp_path, 3.7)
+        start_onboard(group, mesh, "d1", *mav["d1"], slow_sync, tmp_path, -12.3)
+        args = [sys.executable, "-m", "groundstation.cli", "race", "--world", "live", "--players", "mpc_cvel",
+                "mpc_sopt", "--laps", "1", "--drones", "d0", "d1", "--hil-config", str(hil_path), "--out", str(out),
+                "--quiet"]
+        for e in mesh.endpoints:
+            args += ["--zenoh-connect", e]
+        proc = subprocess.run(args, capture_output=True, text=True, timeout=120)
+        group.stop_all()
+        metrics = {d: json.loads((tmp_path / f"onboard-{d}-metrics.json").read_text()) for d in ("d0", "d1")}
+        emulator = json.loads((tmp_path / "emulator-metrics.json").read_text())
+    finally:
+        group.stop_all()
+    print(proc.stderr.strip().splitlines()[0])
+    assert proc.returncode == 1, proc.stderr[-3000:]
+    assert ": d1 never synchronised its clock" in proc.stderr, proc.stderr[-3000:]
+    assert "d1: " in proc.stderr and " of its requests answered" in proc.stderr and "d0: " not in proc.stderr
+    assert metrics["d0"]["clock_sync"]["synced"] and not metrics["d1"]["clock_sync"]["synced"]
+    assert metrics["d1"]["clock_sync"]["slow"] > 20 and metrics["d1"]["estimator"]["fused"] == 0
+    assert not [e for e in emulator["events"] if e["kind"] == "armed"], emulator["events"]
+    assert not _pids_left_after(str(tmp_path)), "a process of this test is still running"
+
+
 def test_a_live_race_of_drones_on_clocks_of_their_own_completes_with_a_verdict(tmp_path):
     """``groundstation race --world live`` against two drones whose computers run on clocks 3.7 s ahead of and
     12.3 s behind the ground's (``onboard run --clock-offset-s``), started by the test as if they were real:
@@ -468,5 +515,8 @@ def test_a_live_race_of_drones_on_clocks_of_their_own_completes_with_a_verdict(t
     assert result["hil"]["crashes"] == {} and all(result["hil"]["landed"].values())
     for d, offset in (("d0", 3.7), ("d1", -12.3)):
         sync = json.loads((tmp_path / f"onboard-{d}-metrics.json").read_text())["clock_sync"]
-        assert sync["synced"] and abs(sync["offset_ms"] + offset * 1e3) <= sync["rtt_ms"] / 2 + 1e-6, sync
+        # within half the best round trip, plus what the fitted rate (true: 0) adds over the <= 10 s since the
+        # best exchange (its window, then the time server's exit before the onboards')
+        bound_ms = sync["rtt_ms"] / 2 + abs(sync["rate_ppm"]) * 1e-6 * 10e3 + 1e-6
+        assert sync["synced"] and abs(sync["offset_ms"] + offset * 1e3) <= bound_ms, sync
     assert not _pids_left_after(str(tmp_path)), "a process of this test is still running"

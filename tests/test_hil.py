@@ -58,7 +58,8 @@ def _pids_left_after(text: str, timeout_s: float = 5.0) -> list[int]:
 
 @contextlib.contextmanager
 def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_latency_s: float | None = None,
-        clock_offsets_s: dict[str, float] | None = None, time_server: bool = True, wait_fresh: bool = True):
+        clock_offsets_s: dict[str, float] | None = None, clock_rates_ppm: dict[str, float] | None = None,
+        time_server: bool = True, wait_fresh: bool = True):
     group = ProcessGroup(tmp_path / "logs", stop_timeout_s=3.0)
     mesh = Mesh()
     listen, connect = mesh.next()
@@ -67,7 +68,7 @@ def hil(tmp_path: Path, drones=(("d0", (0.0, 0.0, 0.0)),), seed: int = 0, mocap_
     link = None
     try:
         start_hil(group, mesh, [DronePlacement(d, pad) for d, pad in drones], seed, metrics_dir=tmp_path,
-                  mocap_latency_s=mocap_latency_s, clock_offsets_s=clock_offsets_s)
+                  mocap_latency_s=mocap_latency_s, clock_offsets_s=clock_offsets_s, clock_rates_ppm=clock_rates_ppm)
         link = DroneLink(session, names, record_truth=True, time_server=time_server)
         link.wait_alive(names, 60)
         if wait_fresh:
@@ -147,7 +148,8 @@ def test_the_groundstation_refuses_drones_on_another_clock():
         while time.monotonic() < deadline and "d1" not in link.unsynced():
             pubs["d1"].put(unsynced.encode())
             time.sleep(0.01)
-        with pytest.raises(RuntimeError, match=r"clock not synchronised: d1 did not"):
+        with pytest.raises(RuntimeError, match=r"clock not synchronised: d1 did not .*\(d1: none of its requests "
+                                               r"arrived here \(race/d1/clock/request"):
             link.check_clocks(0.1)
     finally:
         link.close()
@@ -156,31 +158,39 @@ def test_the_groundstation_refuses_drones_on_another_clock():
 
 
 def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
-    """A drone computer whose clock is 3.7 s ahead of the ground's (``onboard run --clock-offset-s``): it measures
-    the offset against the groundstation's time server, fuses the mocap's ground-clock stamps, arms, takes off
-    and hovers within 5 cm; its state stamps are the ground clock's (the gap at receipt is the transport's
-    alone, independent of the 3.7 s), and its measured offset is the true one within its round trip / 2."""
-    offset = 3.7
-    with hil(tmp_path, clock_offsets_s={"d0": offset}) as (link, group, _):
-        assert link.clock_replies > 0
+    """A drone computer whose clock is 3.7 s ahead of the ground's and runs 1000 ppm fast (``onboard run
+    --clock-offset-s --clock-rate-ppm``; 1000 ppm, an NTP daemon slewing hard, so that the rate shows within the
+    test: the best exchange's offset held over the 5 s window would put the stamps up to 5 ms off): it measures
+    offset and rate against the groundstation's time server, fuses the mocap's ground-clock stamps, arms, takes
+    off and hovers within 5 cm; its state stamps are the ground clock's (the least gap at receipt is the
+    transport's alone, independent of the 3.7 s), and its first offset is the true one within its round trip."""
+    offset, rate_ppm = 3.7, 1000.0
+    with hil(tmp_path, clock_offsets_s={"d0": offset}, clock_rates_ppm={"d0": rate_ppm}) as (link, group, _):
+        assert link.clock_answered["d0"] > 0
         _take_off(link, "d0", 1.0)
+        with link._lock:                # from here on, with the rate fitted (after rate_min_span_s of exchanges)
+            link.clock_gap_ns["d0"] = None
         n, err = _hover_error(link, "d0", (0.0, 0.0, 1.0), 1.0, 2.0)
         assert n > 150 and err < 0.05
-        # receipt - stamp: the transport plus the offset estimate's error (|error| <= rtt / 2), so not the 3.7 s
+        # receipt - stamp: the transport plus the offset estimate's error, so not the 3.7 s, nor the -1 to -5 ms
+        # of an offset held at 1000 ppm (this test fails so with configs/onboard.yaml's rate_min_span_s 0)
         assert -0.001 < link.clock_gap_ns["d0"] * 1e-9 < 0.005
         link.check_clocks(0.1)
         assert link.command("d0", P.CommandKind.LAND) is P.CommandResult.ACCEPTED
         _land_softly(link, "d0")
         group.stop(next(c for c in group.children if c.name == "onboard-d0"))
         sync = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())["clock_sync"]
-    print(f"clock sync: offset {sync['offset_ms']:.4f} ms (true {-offset * 1e3:.1f}), best round trip "
-          f"{sync['rtt_ms']:.4f} ms, {sync['replies']} replies")
+    print(f"clock sync: offset {sync['offset_ms']:.4f} ms (true {-offset * 1e3:.1f} at the start), rate "
+          f"{sync['rate_ppm']:.1f} ppm (true {-rate_ppm / (1 + rate_ppm * 1e-6):.1f}), best round trip "
+          f"{sync['rtt_ms']:.4f} ms, {sync['replies']} replies, least state gap "
+          f"{link.clock_gap_ns['d0'] * 1e-6:.3f} ms")
     assert sync["synced"] and sync["replies"] >= 30
     said = re.search(r"d0: clock synchronised with the ground clock: offset ([-+]\d+\.\d+) ms",
                      (tmp_path / "logs" / "onboard-d0.log").read_text())
-    assert said and abs(float(said.group(1)) + offset * 1e3) < 5.0     # its first estimate, from 3 exchanges
-    # ground - drone = -3.7 s, off by at most half the best round trip (loopback: well under a millisecond)
-    assert abs(sync["offset_ms"] + offset * 1e3) <= sync["rtt_ms"] / 2 + 1e-6
+    # its first estimate, from 3 exchanges within ~1 s of the start (the rate has moved it by ~1 ms by then)
+    assert said and abs(float(said.group(1)) + offset * 1e3) < 5.0
+    # ground - drone drifts at -rate / (1 + rate): the fitted rate within 5 %
+    assert abs(sync["rate_ppm"] + rate_ppm / (1 + rate_ppm * 1e-6)) < 50.0
     assert sync["rtt_ms"] < 5.0
 
 
@@ -194,7 +204,7 @@ def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
         assert not state.has(P.StateFlag.ESTIMATE_FRESH)
         assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.REJECTED_NO_ESTIMATE
         assert link.command("d0", P.CommandKind.KILL) is P.CommandResult.ACCEPTED
-        with pytest.raises(RuntimeError, match="clock not synchronised: d0"):
+        with pytest.raises(RuntimeError, match=r"clock not synchronised: d0 .*none of its requests arrived"):
             link.check_clocks(0.1)
         group.stop(next(c for c in group.children if c.name == "onboard-d0"))
         metrics = json.loads((tmp_path / "onboard-d0-metrics.json").read_text())
