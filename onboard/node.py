@@ -63,6 +63,7 @@ class OnboardNode:
         self._clock_rate = float(clock_rate)             # this clock runs (1 + clock_rate) times the machine's
         self._clock_origin_ns = time.monotonic_ns()
         self.clock = ClockSyncEstimator(cfg.clock_sync)
+        self._clock_replies: list = []                   # (reply, arrival) drained, not yet handed to the clock
         self.cfg = cfg
         self.vehicle = vehicle
         self.link = link
@@ -176,6 +177,9 @@ class OnboardNode:
                         self.pose_age_ns.append(sent - pose.stamp_ns)     # both on this clock
                         self.pose_arrival_ns.append(sent - arrival)
                         self.pose_transport_ns.append(arrival - pose.stamp_ns)
+            for reply, arrival in self._clock_replies:
+                self.clock.on_reply(reply, arrival)
+            self._clock_replies.clear()
             if now >= next_state:
                 next_state = now + state_period
                 self._publish_state(now)
@@ -193,8 +197,8 @@ class OnboardNode:
         est_view = None
         while self._inbox:
             kind, msg, arrival = self._inbox.popleft()
-            if kind == "clock":
-                self.clock.on_reply(msg, arrival)
+            if kind == "clock":        # fitted after the control step: not on a pose's way to the rotors
+                self._clock_replies.append((msg, arrival))
                 continue
             triggered = True
             if kind != "command" and not self.clock.synced:

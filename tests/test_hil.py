@@ -168,7 +168,9 @@ def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
     with hil(tmp_path, clock_offsets_s={"d0": offset}, clock_rates_ppm={"d0": rate_ppm}) as (link, group, _):
         assert link.clock_answered["d0"] > 0
         _take_off(link, "d0", 1.0)
-        with link._lock:                # from here on, with the rate fitted (after rate_min_span_s of exchanges)
+        # from here on with the rate fitted: 3 s of exchanges (10 Hz) span more than rate_min_span_s (2 s)
+        link.wait_for(lambda: link.clock_answered["d0"] >= 30, 10.0, "3 s of clock exchanges")
+        with link._lock:
             link.clock_gap_ns["d0"] = None
         n, err = _hover_error(link, "d0", (0.0, 0.0, 1.0), 1.0, 2.0)
         assert n > 150 and err < 0.05
