@@ -92,7 +92,7 @@ class ClockSyncEstimator:
 
     def _fit_rate(self, best: Exchange) -> float:
         """The least-squares slope of offset against time over the window's better half (0 until they span
-        ``rate_min_span_s``), in the best exchange's frame so that the sums stay small integers' worth."""
+        ``rate_min_span_s``), in seconds relative to the best exchange, where float64 keeps the nanoseconds."""
         window = self._exchanges
         span_ns = window[-1].mid_ns - window[0].mid_ns
         if self.s.rate_min_span_s <= 0 or len(window) < 4 or span_ns < self.s.rate_min_span_s * 1e9:
