@@ -98,6 +98,7 @@ class LMPGGuardSettings:
     repair_time_budget_s: float   # the repair's SQP wall-clock budget (an unconverged, still unsafe one is refused)
     projection_iterations: int    # linearisations of the projection tried before the SQP (0: SQP only)
     projection_corridor_m: float  # the projection keeps the plan within this of the centre line (0: no rows)
+    predict_within_r6: bool       # the opponent's predicted trajectory slowed along its path to its role's R6 limit
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")

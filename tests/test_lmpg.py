@@ -747,3 +747,75 @@ def test_a_model_card_names_the_trainings_own_evaluation():
     assert "| final validation J^0 / J^1 | 1.0 / 2.0 |" in text
     del data["history"][0]["eval_races"]
     assert "training's evaluation" not in card("lmpg_test", data, "", [])
+
+
+def test_a_prediction_slowed_to_a_speed_limit_keeps_its_path():
+    """``slow_to_speed`` against a closed form: a trajectory accelerating at 2 m/s^2 from rest along a curve is
+    retimed so that no knot interval is covered faster than 2 m/s: the same points in the same order (on the
+    original polyline), the closed-form distance while it was slower (s = t^2) and v_max dt per interval after;
+    unchanged where it was within the limit."""
+    from planners.lmpg.planner import slow_to_speed
+
+    dt, k, v_max = 0.1, 20, 2.0
+    t = dt * np.arange(k + 1)
+    s = t**2                                        # 1/2 * 2 m/s^2 * t^2: 2 m/s at t = 1 s
+    radius = 3.0
+    states = np.zeros((k + 1, 11))
+    states[:, 0], states[:, 1] = radius * np.sin(s / radius), radius * (1 - np.cos(s / radius))
+    states[:, 3:6] = np.gradient(states[:, 0:3], dt, axis=0)
+    states[:, 9], states[:, 10] = s, 2 * t
+    out = slow_to_speed(states, dt, v_max)
+    seg = np.linalg.norm(np.diff(out[:, 0:3], axis=0), axis=1)
+    assert np.all(seg <= v_max * dt + 1e-12)
+    np.testing.assert_array_equal(out[0], states[0])
+    a, b = states[:-1, 0:3], states[1:, 0:3]
+    chords = np.concatenate(([0.0], np.cumsum(np.linalg.norm(b - a, axis=1))))
+    along = []                                      # each point's distance along the original polyline
+    for p in out[:, 0:3]:                           # ... on which every point lies
+        w = np.clip(np.einsum("ij,ij->i", p - a, b - a) / np.einsum("ij,ij->i", b - a, b - a).clip(1e-18), 0, 1)
+        gaps = np.linalg.norm(a + w[:, None] * (b - a) - p, axis=1)
+        i = int(np.argmin(gaps))
+        assert gaps[i] < 1e-12
+        along.append(chords[i] + w[i] * np.linalg.norm(b[i] - a[i]))
+    along = np.array(along)
+    slow = t <= 1.0 + 1e-9                          # until 2 m/s the trajectory is unchanged ...
+    np.testing.assert_allclose(out[slow, 0:3], states[slow, 0:3], atol=1e-12)
+    after = np.arange(k + 1)[~slow]                 # ... then it advances v_max dt along the same polyline
+    np.testing.assert_allclose(along[after], chords[slow][-1] + v_max * dt * (after - np.sum(slow) + 1), atol=1e-9)
+    assert np.all(np.diff(out[:, 9]) >= 0) and out[-1, 9] < states[-1, 9]
+    assert np.all(np.linalg.norm(out[1:, 3:6], axis=1) <= v_max + 1e-9)   # the knots' velocities too
+    slow_states = states.copy()
+    slow_states[:, 0:3] *= 0.1                      # within the limit everywhere: returned as it is
+    assert slow_to_speed(slow_states, dt, v_max) is slow_states
+
+
+def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
+    """The shipped lemniscate model's opponent network predicts a defender accelerating past R6's 2 m/s from a
+    HIL race's start (attacker 0.8 m behind, both accelerating): the attacker that believed it rammed the real
+    defender in 4 of 5 HIL races. With ``lmpg_guard.predict_within_r6`` (the default) the guarded planner's
+    prediction stays within the limit on every knot interval; the network's own (the guard off) does not."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    assert config.lmpg_guard.predict_within_r6
+    guarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"))
+    unguarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False)
+    # the drones 0.52 s into `make race` (seed 2), as the referee recorded them; 1.1 s later the attacker hit R3
+    players = (PlayerState(np.array([-0.973, -1.06, 1.453]), np.array([-1.495, -0.757, -0.034]),
+                           np.array([-4.036, -0.922, 0.242]), -1.171),
+               PlayerState(np.array([-1.708, -1.418, 1.48]), np.array([-1.248, 0.007, -0.052]),
+                           np.array([-2.555, 0.925, 0.191]), -0.327))
+    obs = Observation(0.52, 0, players, 0)
+    limit = rules.max_speed(False)
+    dt = guarded.model.dt
+
+    def fastest(states):
+        return float(np.max(np.linalg.norm(np.diff(states[:, 0:3], axis=0), axis=1)) / dt)
+
+    assert fastest(unguarded.plan(obs).opponent) > limit + 0.5
+    assert fastest(guarded.plan(obs).opponent) <= limit + 1e-9
+    off = replace(config, lmpg_guard=replace(config.lmpg_guard, predict_within_r6=False))
+    assert fastest(LMPGPlanner(track, rules, off, model_path("lmpg_lemniscate")).plan(obs).opponent) > limit + 0.5

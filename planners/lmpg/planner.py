@@ -79,6 +79,33 @@ def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
     return nets, data
 
 
+def slow_to_speed(states: np.ndarray, dt: float, v_max: float) -> np.ndarray:
+    """Planner-model states (K + 1, 11) at knots ``dt`` apart, retimed along their own path so that no knot
+    interval is covered faster than ``v_max`` (m/s): the same positions in the same order, reached later where the
+    trajectory was faster. Progress theta follows the path, and velocity, acceleration and ``v_theta`` are
+    differenced from the retimed knots; the first knot (the measured state) is kept. Unchanged if already within."""
+    p = states[:, 0:3]
+    seg = np.linalg.norm(np.diff(p, axis=0), axis=1)
+    step = v_max * dt
+    if not np.any(seg > step + 1e-9):
+        return states
+    length = np.concatenate(([0.0], np.cumsum(seg)))
+    reached = np.empty_like(length)
+    reached[0] = 0.0
+    for k in range(len(seg)):
+        reached[k + 1] = min(length[k + 1], reached[k] + step)
+    out = states.copy()
+    idx = np.clip(np.searchsorted(length, reached, side="right") - 1, 0, len(seg) - 1)
+    frac = np.where(seg[idx] > 0, (reached - length[idx]) / np.where(seg[idx] > 0, seg[idx], 1.0), 0.0)
+    frac = np.clip(frac, 0.0, 1.0)[:, None]
+    out[:, 0:3] = p[idx] + frac * (p[idx + 1] - p[idx])
+    out[:, 9] = states[idx, 9] + frac[:, 0] * (states[idx + 1, 9] - states[idx, 9])
+    out[1:, 3:6] = np.diff(out[:, 0:3], axis=0) / dt
+    out[1:, 6:9] = np.diff(out[:, 3:6], axis=0) / dt
+    out[1:, 10] = np.maximum(np.diff(out[:, 9]) / dt, 0.0)
+    return out
+
+
 class LMPGPlanner:
     def __init__(self, track: Track, rules: Rules, config: PlannerConfig, checkpoint: Path, name: str = "lmpg",
                  relax: float = 0.0, guard: bool = True, timed: bool = True):
@@ -133,9 +160,17 @@ class LMPGPlanner:
     def predict(self, opp: np.ndarray, ego: np.ndarray, opp_attacks: bool,
                 opp_rows: np.ndarray | None = None) -> np.ndarray | None:
         """The opponent's predicted states (K + 1, 11): its own network's strategy (slot 1) rolled out; None if
-        its QP fails. (The guard's repair avoids this prediction as the attacker.)"""
+        its QP fails. With the guard on (which avoids this prediction as the attacker, and repairs against it) and
+        ``lmpg_guard.predict_within_r6``, slowed along its path to the opponent's role speed limit: the network
+        predicts a defender over R6's limit in most attacking steps (p50 2.25 m/s in the first 0.5 s against its
+        2.0 limit, 4.75 over the horizon), and an attacker that believes it flies into the real one."""
         u_opp = self.strategy(1, opp, ego, opp_attacks, opp_rows)
-        return self.model.rollout(opp, u_opp) if u_opp is not None else None
+        if u_opp is None:
+            return None
+        states = self.model.rollout(opp, u_opp)
+        if self.guard and self.config.lmpg_guard.predict_within_r6:
+            states = slow_to_speed(states, self.model.dt, self.rules.max_speed(opp_attacks))
+        return states
 
     def _state(self, player) -> tuple[np.ndarray, np.ndarray]:
         """A player's planner-model state and its lookahead rows (one C call gives both the tangent and the
