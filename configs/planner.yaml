@@ -69,5 +69,5 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   predict_within_r6: true # slow the opponent network's predicted trajectory along its path to the opponent's
                           # role speed limit (R6) before the guard and its repair use it. Off, the attacker
                           # believes a defender at up to 3 m/s (limit 2) and rammed the real one in 4 of 5 HIL
-                          # races within 3 s; on, 5 of 5 flew to their verdict, and lmpg won 2 of 40 target-1 races
-                          # against mpc_cvel instead of 32-37 (docs/results.md)
+                          # races within 3 s; on, 5 of 5 flew to their verdict, and lmpg won 1-2 of 40 target-1
+                          # races against mpc_cvel instead of 30 in the same hour (docs/results.md)
