@@ -64,6 +64,7 @@ class OnboardNode:
         self._clock_origin_ns = time.monotonic_ns()
         self.clock = ClockSyncEstimator(cfg.clock_sync)
         self._clock_replies: list = []                   # (reply, arrival) drained, not yet handed to the clock
+        self._safety_reported = P.StateFlag(0)           # the estimate's latched safety flags last said on stderr
         self.cfg = cfg
         self.vehicle = vehicle
         self.link = link
@@ -177,6 +178,7 @@ class OnboardNode:
                         self.pose_age_ns.append(sent - pose.stamp_ns)     # both on this clock
                         self.pose_arrival_ns.append(sent - arrival)
                         self.pose_transport_ns.append(arrival - pose.stamp_ns)
+            self._report_safety(now)
             for reply, arrival in self._clock_replies:
                 self.clock.on_reply(reply, arrival)
             self._clock_replies.clear()
@@ -240,6 +242,20 @@ class OnboardNode:
                   f"({c['requests']} requests on {P.clock_request_key(self.drone)}, {c['replies']} replies, "
                   f"{c['slow']} too slow): no pose is fused and it will not arm until the groundstation answers",
                   file=sys.stderr, flush=True)
+
+    def _report_safety(self, now: int) -> None:
+        """One stderr line when the estimate's safety flags latch (stale, diverged): what the estimator had seen,
+        so that an operator (and a race's log) can tell a mocap outage from refused poses."""
+        latched = self.sup.flags & (P.StateFlag.ESTIMATE_STALE | P.StateFlag.DIVERGED)
+        if latched == self._safety_reported:
+            return
+        self._safety_reported = latched
+        if not latched:
+            return
+        est = self.est
+        age = "none fused" if est.last_pose_ns is None else f"{(now - est.last_pose_ns) * 1e-6:.1f} ms ago"
+        print(f"onboard run: {self.drone}: {latched.name} in mode {self.sup.mode.name}: last pose {age}; "
+              f"estimator {dict(est.counts)}", file=sys.stderr, flush=True)
 
     def _to_local(self, kind: str, msg, arrival_ns: int):
         """A message's ground-clock times on this computer's clock (at the offset of its arrival: its stamps are

@@ -296,6 +296,11 @@ def test_mocap_dropout_never_flies_on_a_stale_estimate(tmp_path):
         time.sleep(0.3)
         assert link.command("d0", P.CommandKind.ARM) is P.CommandResult.REJECTED_NO_ESTIMATE
         assert not _events(link, "d0", P.SimEventKind.ARMED)[1:], "the flight controller must not be armed again"
+    # the onboard said why it landed, with the age of its last pose (the outage's 0.1 s timeout, not a refusal)
+    said = re.search(r"d0: ESTIMATE_STALE in mode (\w+): last pose (\d+\.\d) ms ago; estimator \{",
+                     (tmp_path / "logs" / "onboard-d0.log").read_text())
+    assert said and said.group(1) in ("HOVER", "LAND"), (tmp_path / "logs" / "onboard-d0.log").read_text()[-2000:]
+    assert CFG.estimator.pose_timeout_s <= float(said.group(2)) * 1e-3 < CFG.estimator.pose_timeout_s + 0.05
 
 
 def test_kill_stops_the_motors_within_one_control_period(tmp_path):
