@@ -90,13 +90,13 @@ def slow_to_speed(states: np.ndarray, dt: float, v_max: float) -> np.ndarray:
     if not np.any(seg > step + 1e-9):
         return states
     length = np.concatenate(([0.0], np.cumsum(seg)))
-    reached = np.empty_like(length)
-    reached[0] = 0.0
-    for k in range(len(seg)):
-        reached[k + 1] = min(length[k + 1], reached[k] + step)
+    # the distance along the path at knot k: min(length[k], reached[k - 1] + step), i.e. in closed form
+    # min over j <= k of length[j] + (k - j) step
+    k = np.arange(len(length))
+    reached = k * step + np.minimum.accumulate(length - k * step)
     out = states.copy()
     idx = np.clip(np.searchsorted(length, reached, side="right") - 1, 0, len(seg) - 1)
-    frac = np.where(seg[idx] > 0, (reached - length[idx]) / np.where(seg[idx] > 0, seg[idx], 1.0), 0.0)
+    frac = np.divide(reached - length[idx], seg[idx], out=np.zeros_like(reached), where=seg[idx] > 0)
     frac = np.clip(frac, 0.0, 1.0)[:, None]
     out[:, 0:3] = p[idx] + frac * (p[idx + 1] - p[idx])
     out[:, 9] = states[idx, 9] + frac[:, 0] * (states[idx + 1, 9] - states[idx, 9])
