@@ -99,6 +99,8 @@ class LMPGGuardSettings:
     projection_iterations: int    # linearisations of the projection tried before the SQP (0: SQP only)
     projection_corridor_m: float  # the projection keeps the plan within this of the centre line (0: no rows)
     predict_within_r6: bool       # the opponent's predicted trajectory slowed along its path to its role's R6 limit
+    repair_at_trained_speed: bool  # the repair plans at the policy's training speed margin, not margins.speed_mps
+    check_constant_velocity_defender: bool  # the attacker also keeps R3's distance from a constant-velocity defender
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")

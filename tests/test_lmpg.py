@@ -484,7 +484,8 @@ def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path)
         if plan.status is not PlanStatus.OK:
             continue
         if plan.extras["repair"] != "sqp":      # (a converged SQP repair is flown as the MPC would fly it)
-            assert planner._unsafe(obs, plan.states, plan.opponent) == ""
+            opp_state = planner._state(players[obs.opponent])[0]
+            assert planner._unsafe(obs, plan.states, planner._defenders(obs, opp_state, plan.opponent)) == ""
         if not plan.extras["guarded"]:
             continue
         repairs[plan.extras["repair"]] += 1
@@ -819,3 +820,69 @@ def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
     assert fastest(guarded.plan(obs).opponent) <= limit + 1e-9
     off = replace(config, lmpg_guard=replace(config.lmpg_guard, predict_within_r6=False))
     assert fastest(LMPGPlanner(track, rules, off, model_path("lmpg_lemniscate")).plan(obs).opponent) > limit + 0.5
+
+
+def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
+    """A defender's plan over R6 is repaired by the SQP to the speed the MPCs plan (``margins.speed_mps`` under
+    the limit: 1.75 m/s at high speed), not to the policy's training margin (0.5 for the shipped models: 1.5 m/s)
+    unless ``lmpg_guard.repair_at_trained_speed`` says so. The state: `lmpg` (player 0) 0.8 m ahead of
+    `mpc_cvel` right after overtaking it, still at 2.6 m/s, in a fast-world race on the lemniscate; its network
+    plans 2.84 m/s."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    assert not config.lmpg_guard.repair_at_trained_speed
+    players = (PlayerState(np.array([2.031, -1.283, 1.441]), np.array([2.212, -1.318, -0.388]),
+                           np.array([0.774, 4.113, -1.065]), 9.93),
+               PlayerState(np.array([1.33, -1.213, 1.5]), np.array([1.585, -0.773, 0.001]),
+                           np.array([0.844, 1.755, -0.002]), 9.136))
+    obs = Observation(5.3, 0, players, 1)
+    bare = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False, timed=False)
+    assert np.max(np.linalg.norm(bare.plan(obs).states[1:6, 3:6], axis=1)) > rules.max_speed(False) + 0.5
+    trained = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False).meta
+    trained_margin = trained["planner_config"]["margins"]["speed_mps"]
+    assert trained_margin > config.margins.speed_mps + 0.2
+    for flag, expected in ((False, config.planned_speed(rules, False)),
+                           (True, rules.max_speed(False) - trained_margin)):
+        cfg = replace(config, lmpg_guard=replace(config.lmpg_guard, repair_at_trained_speed=flag))
+        plan = LMPGPlanner(track, rules, cfg, model_path("lmpg_lemniscate"), timed=False).plan(obs)
+        assert plan.extras["guarded"] and plan.extras["repair"] == "sqp"
+        cruise = np.linalg.norm(plan.states[10:, 3:6], axis=1)     # from 1 s on, slowed from the overtake
+        assert np.all(np.abs(cruise - expected) < 0.1), (flag, cruise, expected)
+
+
+def test_the_attacker_can_keep_clear_of_a_constant_velocity_defender_too():
+    """With ``lmpg_guard.check_constant_velocity_defender`` the attacker's plan keeps R3's distance plus the
+    guard's margin over the guard's horizon from the defender flying on at its measured velocity (positions
+    ``p + t v``, computed here), not only from the network's prediction. The state is the HIL start of the test
+    above (the defender slower than predicted): the default plan passes 0.32 m from that defender, inside R3."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    players = (PlayerState(np.array([-0.973, -1.06, 1.453]), np.array([-1.495, -0.757, -0.034]),
+                           np.array([-4.036, -0.922, 0.242]), -1.171),
+               PlayerState(np.array([-1.708, -1.418, 1.48]), np.array([-1.248, 0.007, -0.052]),
+                           np.array([-2.555, 0.925, 0.191]), -0.327))
+    obs = Observation(0.52, 0, players, 0)
+    assert not config.lmpg_guard.check_constant_velocity_defender
+    on = replace(config, lmpg_guard=replace(config.lmpg_guard, check_constant_velocity_defender=True))
+    default = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False)
+    checked = LMPGPlanner(track, rules, on, model_path("lmpg_lemniscate"), timed=False)
+    g = checked._guard_stages
+    flying_on = players[1].p + checked.model.dt * np.arange(1, g + 1)[:, None] * players[1].v
+
+    def gaps(plan):
+        return (float(np.min(np.linalg.norm(plan.states[1:1 + g, 0:3] - flying_on, axis=1))),
+                float(np.min(np.linalg.norm(plan.states[1:1 + g, 0:3] - plan.opponent[1:1 + g, 0:3], axis=1))))
+
+    plan = default.plan(obs)
+    assert gaps(plan)[0] < rules.collision_radius_m < checked.guard_distance <= gaps(plan)[1]
+    plan = checked.plan(obs)
+    assert plan.status.value == "ok" and plan.extras["guarded"]
+    assert min(gaps(plan)) >= checked.guard_distance

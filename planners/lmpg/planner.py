@@ -6,21 +6,23 @@ the ego's strategy is its plan, the opponent's is the prediction. A few hundred 
 thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/models/lmpg_<track>.pt``);
 ``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
 
-**Guard** (not in the paper): a learned policy is only approximately optimal, and near a hard rule an
-approximation error loses the race on the spot. When the policy's plan, within its first ``lmpg_guard.horizon_s``
+**Guard** (not in the paper): a learned policy is only approximately optimal, and near a hard rule an approximation
+error loses the race on the spot. When the policy's plan, within its first ``lmpg_guard.horizon_s``
 (``configs/planner.yaml``), exceeds the role's speed limit minus ``margin_mps`` (R6), or, for the attacker, comes
 closer to the predicted defender than R3's radius plus ``collision_margin_m``, or leaves the ``corridor_m`` around
 the centre line (gates, R4; track limit, R5; ``unseen_track_corridor_m`` on a track the model was not trained on, as
-``lmpg_gen`` races), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves:
-this player's cost against the policy's own prediction of the opponent), warm-started from the policy's
-strategy. It costs an MPC solve in the steps where it triggers, which ``Plan.extras["guarded"]`` records (and the
-race log counts); it can be switched off (``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair
-that fails, or stops unconverged (the SQP's wall-clock budget on a loaded machine) while the plan still breaks
-one of the guard's conditions, is not flown: the planner keeps its previous plan (``FALLBACK``, counted in
-``guard_rejections``), as the MPCs do when their solve fails. A converged repair is flown as the MPC would fly it.
-With ``lmpg_guard.projection_iterations`` > 0 the guard first projects the network's reference onto the rules it
-checks (``planners.lmpg.safety_projection``: the layer's QP with R6, R3 and a corridor added, linearised), and
-only what that cannot repair goes to the SQP (``Plan.extras["repair"]``: "projection" or "sqp").
+``lmpg_gen`` races), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves: this player's cost against
+the policy's own prediction of the opponent, at the speed the MPCs plan), warm-started from the policy's strategy.
+With ``check_constant_velocity_defender`` the attacker also keeps that distance from the defender flying on at its
+measured velocity, and the repair avoids the nearer of the two. It costs an MPC solve in the steps where it
+triggers, which ``Plan.extras["guarded"]`` records (and the race log counts); it can be switched off
+(``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair that fails, or stops unconverged (the SQP's
+wall-clock budget on a loaded machine) while the plan still breaks one of the guard's conditions, is not flown: the
+planner keeps its previous plan (``FALLBACK``, counted in ``guard_rejections``), as the MPCs do when their solve
+fails. A converged repair is flown as the MPC would fly it. With ``lmpg_guard.projection_iterations`` > 0 the guard
+first projects the network's reference onto the rules it checks (``planners.lmpg.safety_projection``: the layer's QP
+with R6, R3 and a corridor added, linearised), and only what that cannot repair goes to the SQP
+(``Plan.extras["repair"]``: "projection" or "sqp").
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from planners.lmpg.encoding import ObservationSpec, encode_one, lookahead_rows
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
 from planners.lmpg.safety_projection import SafetyProjection
-from planners.mpc import SinglePlayerProblem
+from planners.mpc import SinglePlayerProblem, constant_velocity_prediction
 from planners.plan import Observation, Plan, PlanStatus, initial_state
 from planners.planner_config import PlannerConfig
 from planners.rules import Rules
@@ -126,12 +128,14 @@ class LMPGPlanner:
         unseen = config.lmpg_guard.unseen_track_corridor_m
         self.guard_corridor = config.lmpg_guard.corridor_m if self.on_trained_track or unseen <= 0 else unseen
         self._guard_stages = max(1, min(self.model.horizon, round(config.lmpg_guard.horizon_s / self.model.dt)))
+        self._times = self.model.dt * np.arange(1, self.model.horizon + 1)
         # the repair starts from a strategy the SQP has not seen: give it the iterations of a cold start
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
-        # ... and the speed the policy was trained to plan (training's margin): a repair that flies faster than
-        # that takes the drone to states the policy never saw, where it errs again
+        # ... at the speed the MPCs plan (margins.speed_mps), or with repair_at_trained_speed at the policy's
+        # training margin (0.5 m/s for the shipped models): a defender then repaired to 1.5 m/s against the MPCs'
+        # 1.75 and lost 38-39 of 40 target-1 races by lead time (docs/results.md)
         trained_margin = (self.meta.get("planner_config") or {}).get("margins", {}).get("speed_mps")
-        if trained_margin is not None:
+        if trained_margin is not None and config.lmpg_guard.repair_at_trained_speed:
             repair_cfg = replace(repair_cfg, margins=replace(repair_cfg.margins, speed_mps=float(trained_margin)))
         self._repair = SinglePlayerProblem(track, rules, repair_cfg, timed) if self.guard else None
         self._repair_config = repair_cfg
@@ -198,20 +202,23 @@ class LMPGPlanner:
             return self._fallback(obs, start, "the trajectory QP failed")
         states = self.model.rollout(ego_state, us)
         guarded, repair = False, ""
-        if self.guard and self._unsafe(obs, states, prediction):
-            projected = self._project_safely(obs, ego_state, u_hat, us, prediction)
+        defenders = self._defenders(obs, opp_state, prediction)
+        if self.guard and self._unsafe(obs, states, defenders):
+            # repaired against the defender (hypothesis) the policy's plan comes closest to
+            nearest = min(defenders, key=lambda d: self._gap(states, d[1]))[1] if defenders else prediction
+            projected = self._project_safely(obs, ego_state, u_hat, us, nearest, defenders)
             if projected is not None:
                 us, states, repair = projected, self.model.rollout(ego_state, projected), "projection"
                 self.projected += 1
             else:
-                repaired = self._guard(obs, ego_state, us, prediction)
+                repaired = self._guard(obs, ego_state, us, nearest)
                 problem = ""
                 if not repaired.status.has_new_plan:
                     problem = f"the guard's repair failed: {repaired.message}"
                 elif repaired.status is not PlanStatus.OK:
                     # an SQP stopped early (its wall-clock budget on a loaded machine: one iteration) can return
                     # the policy's plan almost unchanged; a converged repair is flown as the MPC would fly it
-                    unsafe = self._unsafe(obs, repaired.xs, prediction)
+                    unsafe = self._unsafe(obs, repaired.xs, defenders)
                     if unsafe:
                         problem = (f"the guard's repair stopped unconverged ({repaired.status.value}, "
                                    f"{repaired.iterations} iterations) and is still unsafe: {unsafe}")
@@ -230,17 +237,36 @@ class LMPGPlanner:
         self.last = plan
         return plan
 
-    def _unsafe(self, obs: Observation, states: np.ndarray, prediction: np.ndarray | None) -> str:
-        """Why ``states`` (K + 1, 11) must not be flown, within the guard's horizon: '' if they may."""
+    def _defenders(self, obs: Observation, opp_state: np.ndarray | None,
+                   prediction: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
+        """The defender's futures (name, states (K + 1, 11)) the attacker's plan must keep R3's distance from:
+        the opponent network's prediction and, with ``lmpg_guard.check_constant_velocity_defender``, the defender
+        flying on at its measured velocity (what ``mpc_cvel`` predicts). None as the defender (R3 binds the
+        attacker)."""
+        if not obs.ego_is_attacker or opp_state is None:
+            return []
+        out = [("predicted", prediction)] if prediction is not None else []
+        if self.config.lmpg_guard.check_constant_velocity_defender:
+            out.append(("constant-velocity", constant_velocity_prediction(opp_state, self._times)))
+        return out
+
+    def _gap(self, states: np.ndarray, defender: np.ndarray) -> float:
+        """The least distance (m) of ``states`` from ``defender`` over the guard's horizon."""
+        g = self._guard_stages
+        return float(np.min(np.linalg.norm(states[1:1 + g, 0:3] - defender[1:1 + g, 0:3], axis=1)))
+
+    def _unsafe(self, obs: Observation, states: np.ndarray, defenders: list[tuple[str, np.ndarray]]) -> str:
+        """Why ``states`` (K + 1, 11) must not be flown, within the guard's horizon: '' if they may.
+        ``defenders``: the defender's futures to keep clear of (:meth:`_defenders`; empty as the defender)."""
         g = self._guard_stages
         limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
         speed = float(np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)))
         if speed > limit:
             return f"speed {speed:.2f} m/s over {limit:.3f} (R6 less the guard's margin)"
-        if obs.ego_is_attacker and prediction is not None:
-            gap = float(np.min(np.linalg.norm(states[1:1 + g, 0:3] - prediction[1:1 + g, 0:3], axis=1)))
+        for which, defender in defenders if obs.ego_is_attacker else ():
+            gap = self._gap(states, defender)
             if gap < self.guard_distance:
-                return f"{gap:.2f} m from the predicted defender (R3 needs {self.guard_distance:.2f} with the margin)"
+                return f"{gap:.2f} m from the {which} defender (R3 needs {self.guard_distance:.2f} with the margin)"
         if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
             return f"further than {self.guard_corridor} m from the centre line"
         return ""
@@ -254,7 +280,7 @@ class LMPGPlanner:
         return bool(np.any(np.linalg.norm(positions - points, axis=1) > self.guard_corridor))
 
     def _project_safely(self, obs: Observation, ego_state: np.ndarray, u_hat: np.ndarray, us: np.ndarray,
-                        prediction: np.ndarray | None) -> np.ndarray | None:
+                        prediction: np.ndarray | None, defenders: list[tuple[str, np.ndarray]]) -> np.ndarray | None:
         """The network's reference projected onto the guard's rules (``SafetyProjection``), or None (no projection
         configured, or none that passes the guard). It projects to the speed and distance the MPC plans with
         (its margins, tighter than the guard's): the slack absorbs the linearisation's error."""
@@ -265,7 +291,7 @@ class LMPGPlanner:
         cfg = self._repair_config
         return self._projection(ego_state, u_hat, us, cfg.planned_speed(self.rules, attacker), defender,
                                 cfg.planned_collision_radius(self.rules),
-                                lambda xs: not self._unsafe(obs, xs, prediction),
+                                lambda xs: not self._unsafe(obs, xs, defenders),
                                 lambda p: self._centre(p, obs.players[obs.ego].progress),
                                 self.config.lmpg_guard.projection_corridor_m)
 
