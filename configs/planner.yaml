@@ -74,7 +74,7 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   repair_at_trained_speed: false  # the repair (SQP or projection) plans at margins.speed_mps under R6, as the
                           # MPCs do; true: at the policy's training margin (0.5 for the shipped models), i.e. a
                           # defender at 1.5 m/s against the MPCs' 1.75. On 2026-12-18, same hour, target 1
-                          # (lmpg vs mpc_cvel, 40 async races): 2 of 40 with true, 20 of 40 with false; HIL
+                          # (lmpg vs mpc_cvel, 40 async races): 2-3 of 40 with true, 20 of 40 with false; HIL
                           # lmpg vs mpc_sopt: true lost 4 of 8 seeds by its own R3, false none of 10
   check_constant_velocity_defender: false  # the attacker also keeps R3's distance (plus collision_margin_m)
                           # from the defender flying on at its measured velocity, as mpc_cvel predicts it, not
