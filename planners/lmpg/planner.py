@@ -133,7 +133,7 @@ class LMPGPlanner:
         repair_cfg = replace(config, sqp=replace(config.sqp, max_iterations=config.sqp.max_iterations_cold))
         # ... at the speed the MPCs plan (margins.speed_mps), or with repair_at_trained_speed at the policy's
         # training margin (0.5 m/s for the shipped models): a defender then repaired to 1.5 m/s against the MPCs'
-        # 1.75 and lost 38-39 of 40 target-1 races by lead time (docs/results.md)
+        # 1.75 and won 2-3 of 40 target-1 races (20 at the MPCs' speed; docs/results.md)
         trained_margin = (self.meta.get("planner_config") or {}).get("margins", {}).get("speed_mps")
         if trained_margin is not None and config.lmpg_guard.repair_at_trained_speed:
             repair_cfg = replace(repair_cfg, margins=replace(repair_cfg.margins, speed_mps=float(trained_margin)))
@@ -241,7 +241,7 @@ class LMPGPlanner:
                    prediction: np.ndarray | None) -> list[tuple[str, np.ndarray]]:
         """The defender's futures (name, states (K + 1, 11)) the attacker's plan must keep R3's distance from:
         the opponent network's prediction and, with ``lmpg_guard.check_constant_velocity_defender``, the defender
-        flying on at its measured velocity (what ``mpc_cvel`` predicts). None as the defender (R3 binds the
+        flying on at its measured velocity (what ``mpc_cvel`` predicts). Empty as the defender (R3 binds the
         attacker)."""
         if not obs.ego_is_attacker or opp_state is None:
             return []
