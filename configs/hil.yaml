@@ -41,9 +41,20 @@ groundstation:
   stage_timeout_s: 30.0          # takeoff and transfer each
   process_stop_timeout_s: 5.0    # SIGINT -> wait -> SIGTERM -> wait -> SIGKILL
   planner_nice: -10              # planner processes' niceness (negative: ahead of other work on the machine)
+  groundstation_nice: -10        # this process's niceness while racing (its referee and drone link): at 0 it got
+                                 # 3 % of a core behind the planners once and ended a race "d0 lost (no state for
+                                 # 1.30 s)" (2026-12-18; the referee's judged state age is in result.json)
   state_timeout_s: 1.0           # racing, a drone whose state (100 Hz) has not arrived for this long is lost:
                                  # the race ends (the referee would judge a stale, extrapolated state). Zenoh's
                                  # lease alone takes 10 s; 0.3 s ended a race here at load 5 (the groundstation
                                  # process starved behind the planners at nice -10)
+  referee_max_state_age_s: 0.05  # the referee judges a tick on a drone's estimates no further than this from it
+                                 # (interpolated, or extrapolated from the newest); ticks without are counted
+                                 # (result.json: hil.referee.stale_ticks). A starved groundstation once judged
+                                 # states 0.25-1.6 s old and gave R4 / R5 verdicts nobody earned (2026-12-18)
+  referee_max_lag_s: 1.0         # a referee this far behind the race (its thread starved) ends it: its roles reach
+                                 # the planners too late (as long as state_timeout_s: as bad as a silent drone).
+                                 # Check races: 1-6 ms after a tick (p50), 22-230 ms at most; beside two CPU hogs
+                                 # 0.5-5 s (docs/hil_benchmarks.md)
   max_clock_gap_s: 0.1           # a drone's state stamps further than this from this machine's clock at receipt
                                  # (best case): the race does not start (stamps are per-machine monotonic clocks)

@@ -29,6 +29,7 @@ until every drone has landed. Plans reach the file as the planners publish them:
 from __future__ import annotations
 
 import json
+import sys
 import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -38,7 +39,7 @@ import numpy as np
 import configs
 from groundstation.hil_link import DroneLink
 from groundstation.hil_world import DronePlacement, Mesh, start_hil
-from groundstation.processes import ProcessGroup
+from groundstation.processes import ProcessGroup, niceness
 from groundstation.race import PlayerLog, RaceLog, RaceOutcome, RaceSetup
 from groundstation.referee_node import RefereeNode
 from onboard import protocol as P
@@ -64,15 +65,19 @@ class HilRaceSettings:
     stage_timeout_s: float
     process_stop_timeout_s: float
     planner_nice: int
+    groundstation_nice: int
     state_timeout_s: float
+    referee_max_state_age_s: float
+    referee_max_lag_s: float
     max_clock_gap_s: float
 
     def __post_init__(self):
         for name in ("takeoff_height_m", "goto_speed_mps", "start_tolerance_m", "start_speed_mps",
                      "land_timeout_s", "startup_timeout_s", "stage_timeout_s", "process_stop_timeout_s",
-                     "state_timeout_s", "max_clock_gap_s"):
+                     "state_timeout_s", "referee_max_state_age_s", "referee_max_lag_s", "max_clock_gap_s"):
             require(getattr(self, name) > 0, name, "must be positive")
         require(-20 <= self.planner_nice <= 19, "planner_nice", "must be in -20..19")
+        require(-20 <= self.groundstation_nice <= 19, "groundstation_nice", "must be in -20..19")
 
 
 def load_hil_race_settings(path: str | Path | None = None) -> HilRaceSettings:
@@ -167,14 +172,21 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             ref_session = P.open_session(listen_r, connect_r, mesh.config("groundstation"))
             referee = RefereeNode(ref_session, track, rules, drones, grid.attacker0, grid.progress, REFEREE_RATE_HZ,
                                   on_sample=recorder.sample if recorder is not None else None,
-                                  no_plan_timeout_s=wcfg.no_plan_timeout_s)
+                                  no_plan_timeout_s=wcfg.no_plan_timeout_s,
+                                  max_state_age_s=settings.referee_max_state_age_s,
+                                  max_lag_s=settings.referee_max_lag_s)
             if recorder is not None:
                 tap = _tap(session, recorder, referee)
             cpu0 = {c.name: c.cpu_seconds() for c in group.children}
             own0 = time.process_time()   # this process: the referee node's thread and the drone link
             race_wall0 = time.monotonic()
-            referee.start()
-            _watch(link, referee, drones, group, rules, options, settings)
+            # the race itself with this process (its Zenoh threads, the referee's) as far ahead of the machine's
+            # other work as the planners: at nice 0 it once got 3 % of a core behind them and lost a drone's state
+            with niceness(settings.groundstation_nice) as warning:
+                if warning:
+                    print(f"groundstation: warning: {warning}", file=sys.stderr)
+                referee.start()
+                _watch(link, referee, drones, group, rules, options, settings)
             race_wall = time.monotonic() - race_wall0
             cpu = {c.name: _cpu_percent(cpu0.get(c.name), c.cpu_seconds(), race_wall) for c in group.children}
             cpu["groundstation"] = _cpu_percent(own0, time.process_time(), race_wall)
@@ -220,7 +232,7 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
     outcome.hil = {"world": options.world, "drones": drones, "crashes": crashes, "landed": landed,
                    "cpu_percent": cpu, "exit_codes": codes, "timings_s": dict(timings),
                    "metrics": _read_metrics(out, drones), "planners_started": planners,
-                   "planner_cpu_share": planner_cpu_shares(logs)}
+                   "planner_cpu_share": planner_cpu_shares(logs), "referee": referee.timing()}
     if recorder is not None:
         # what recording cost the judging thread (the sample hook, wall s) and what the tap recorded
         hook_s = getattr(recorder, "busy_s", 0.0) - busy0

@@ -43,6 +43,36 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+@contextlib.contextmanager
+def niceness(value: int):
+    """Every thread of this process at niceness ``value`` inside the block, then back to the main thread's value
+    before it. On Linux niceness belongs to each thread (a thread inherits its creator's when it starts), so every
+    thread listed in ``/proc/self/task`` is set, and threads started inside the block inherit it; child processes
+    started inside it would too. Yields '' or, if the system refused (no privilege to lower it), a warning: the
+    block then runs at the old niceness."""
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+
+    def set_all(v: int) -> None:
+        for tid in os.listdir("/proc/self/task"):
+            with contextlib.suppress(ProcessLookupError):   # a thread that ended meanwhile
+                os.setpriority(os.PRIO_PROCESS, int(tid), v)
+
+    warning = ""
+    try:
+        if value != before:
+            set_all(value)
+    except (OSError, ValueError) as exc:
+        warning = f"niceness {value} refused ({exc}); running at {before}"
+        with contextlib.suppress(OSError):
+            set_all(before)
+    try:
+        yield warning
+    finally:
+        if value != before and not warning:
+            with contextlib.suppress(OSError):
+                set_all(before)
+
+
 def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
     """``n`` distinct ports that are free on 127.0.0.1 now (TCP or UDP, all held open while choosing)."""
     socks = []

@@ -3,7 +3,14 @@ rate with :class:`groundstation.referee.Referee` (rules R1-R8, positions and vel
 roles (``race/referee/roles``, every tick) and events (``race/referee/events``) over Zenoh.
 
 It runs on its own Zenoh session in a thread of the groundstation process; the race clock is the monotonic
-clock from ``race_t0_ns``. Each drone's last estimate is extrapolated at constant velocity to the tick time.
+clock from ``race_t0_ns``, and the ticks lie on its ``1 / rate_hz`` grid. A tick is judged on the drones'
+estimates around it (their stamps, not their arrival): interpolated between the two either side, or extrapolated
+at constant velocity from the newest if no newer one has arrived and it is at most ``max_state_age_s`` old; a
+tick with a drone's estimates further apart than that is not judged (counted in :meth:`timing`). A judging
+thread that wakes late judges every tick it missed, in order. Before, a starved groundstation judged whatever
+state it held at the time it woke: states 0.25-1.6 s old, extrapolated off the track (verdicts R4 and R5 that no
+drone had earned), and ticks up to 1.8 s apart (a gate checked on the chord between them). A judging thread
+more than ``max_lag_s`` behind ends the race: its roles would reach the planners too late to race on.
 
 Rule NP, as in the fast world (:func:`groundstation.race.run_race`): the node also listens to every drone's
 ``race/<drone>/reference``; once a drone has flown a planner reference, a drone whose latest reference ran out
@@ -19,21 +26,28 @@ next tick, never the state callbacks or this tick's roles.
 
 from __future__ import annotations
 
+import bisect
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
+from groundstation.outputs import percentiles_ms
 from groundstation.referee import Referee
 from onboard import protocol as P
 from planners.rules import Rules
 from planners.track import Track
 
+#: estimates kept per drone (2.56 s at 100 Hz): a stall of the judging thread up to that long is judged afterwards
+_HISTORY = 256
+
 
 class RefereeNode:
     def __init__(self, session, track: Track, rules: Rules, drones: list[str], attacker0: int,
-                 start_progress, rate_hz: float = 100.0, on_sample=None, no_plan_timeout_s: float | None = None):
+                 start_progress, rate_hz: float = 100.0, on_sample=None, no_plan_timeout_s: float | None = None,
+                 max_state_age_s: float | None = None, max_lag_s: float | None = None):
         self.session = session
         self.on_sample = on_sample
         self.drones = drones
@@ -41,7 +55,9 @@ class RefereeNode:
         self.referee = Referee(track, rules, attacker0, self.n, start_progress)
         self.period_ns = int(1e9 / rate_hz)
         self._lock = threading.Lock()
-        self.states: dict[str, P.StateEstimate | None] = dict.fromkeys(drones)
+        # each drone's recent estimates in stamp order: the ticks are judged on them, also after a stall
+        self._history: dict[str, deque[P.StateEstimate]] = {d: deque(maxlen=_HISTORY) for d in drones}
+        self._stamps: dict[str, deque[int]] = {d: deque(maxlen=_HISTORY) for d in drones}
         self._dec = P.Decoder(P.StateEstimate)
         self._subs = [session.declare_subscriber(P.state_key(d), self._on_state(d)) for d in drones]
         self.no_plan_timeout_ns = None if no_plan_timeout_s is None else round(no_plan_timeout_s * 1e9)
@@ -62,6 +78,11 @@ class RefereeNode:
         self.log_a: list[np.ndarray] = []
         self.log_progress: list[np.ndarray] = []
         self.log_attacker: list[int] = []
+        self.state_age_ns: list[int] = []   # per judged tick: how far from it the estimates it was judged on lie
+        self.lag_ns: list[int] = []         # per judged tick: how long after the tick it was judged
+        self.max_state_age_ns = None if max_state_age_s is None else round(max_state_age_s * 1e9)
+        self.stale_ticks = 0                # ticks not judged: no estimate of a drone within max_state_age_s
+        self.max_lag_ns = None if max_lag_s is None else round(max_lag_s * 1e9)
         self.finished_at_ns: int | None = None
 
     def _on_state(self, drone: str):
@@ -69,7 +90,11 @@ class RefereeNode:
             msg = self._dec(sample.payload.to_bytes())
             if msg is not None:
                 with self._lock:
-                    self.states[drone] = msg
+                    history = self._history[drone]
+                    if history and msg.stamp_ns <= history[-1].stamp_ns:
+                        return      # older than what this drone already said (reordered, or replayed): dropped
+                    history.append(msg)
+                    self._stamps[drone].append(msg.stamp_ns)
         return callback
 
     def _on_reference(self, drone: str):
@@ -110,27 +135,42 @@ class RefereeNode:
         return self.referee.finished
 
     def _loop(self) -> None:
-        next_tick = self.race_t0_ns
+        next_wake = tick = self.race_t0_ns     # tick: the next tick to judge, on the race clock's 1 / rate grid
         while not self._stop.is_set():
             now = time.monotonic_ns()
-            if now < next_tick:
-                time.sleep((next_tick - now) * 1e-9)
+            if now < next_wake:
+                time.sleep((next_wake - now) * 1e-9)
                 continue
-            next_tick += self.period_ns
-            if next_tick < now:
-                next_tick = now + self.period_ns
-            sample = None
+            next_wake += self.period_ns
+            if next_wake < now:
+                next_wake = now + self.period_ns
+            samples = []
             with self._lock:
-                states = [self.states[d] for d in self.drones]
-                if any(s is None for s in states):
-                    continue
-                if not self.referee.finished:
-                    sample = self._judge(now, states)
-                elif self.state is P.RaceState.RUNNING:
+                # every tick up to now, in order: after a stall (this process starved) the ticks it missed are
+                # judged late on the estimates the drones published around them, not skipped or extrapolated
+                while tick <= now and not self.referee.finished:
+                    at = self._states_at(tick)
+                    if at == "wait":
+                        break
+                    if self.max_lag_ns is not None and now - tick > self.max_lag_ns:
+                        # roles announced this late misinform the planners (the attacker avoids collisions): no race
+                        behind = (now - tick) * 1e-9
+                        self.referee.finish((tick - self.race_t0_ns) * 1e-9, f"the referee fell {behind:.2f} s behind "
+                                            "the race (this computer starved the groundstation)")
+                        self._publish_event(self.referee.events[-1])
+                        break
+                    if at == "stale":
+                        self.stale_ticks += 1
+                    else:
+                        samples.append(self._judge(tick, now, *at))
+                    tick += self.period_ns
+                if self.referee.finished and self.state is P.RaceState.RUNNING:
                     self.state = P.RaceState.FINISHED
                     self.finished_at_ns = now
             self._publish_roles(now)
-            if sample is not None and self.on_sample is not None:
+            for sample in samples:
+                if self.on_sample is None:
+                    break
                 t, p, v, a, events = sample
                 try:
                     self.on_sample(t, p, v, a, self.referee, events)
@@ -138,19 +178,54 @@ class RefereeNode:
                     print(f"referee node: on_sample failed, disabled: {exc!r}", file=sys.stderr)
                     self.on_sample = None
 
-    def _judge(self, now: int, states: list[P.StateEstimate]):
-        """Judge one tick; ``(t, p, v, a, events)`` of it."""
-        t = (now - self.race_t0_ns) * 1e-9
-        p = np.array([s.p + s.v * ((now - s.stamp_ns) * 1e-9) for s in states])
-        v = np.array([s.v for s in states])
-        a = np.array([s.a for s in states])
+    def _states_at(self, tick: int):
+        """Every drone's position, velocity and acceleration (each (n, 3)) at ``tick`` (ns) and how far (ns) the
+        estimates they come from lie before it: interpolated between the two estimates around the tick, or
+        extrapolated at constant velocity from the newest one if none is newer yet. ``"wait"``: a drone's newest
+        estimate is older than ``max_state_age_s``, or it has none yet (a newer one may be on its way);
+        ``"stale"``: the estimates around the tick are further apart than that (a drone went silent), or the tick
+        is older than every estimate kept. Without ``max_state_age_s`` any gap is bridged."""
+        limit = self.max_state_age_ns
+        p, v, a, age = [], [], [], 0
+        for d in self.drones:
+            history, stamps = self._history[d], self._stamps[d]
+            if not history:
+                return "wait"                              # its first estimate may be on its way
+            k = bisect.bisect_right(stamps, tick) - 1      # the newest estimate at or before the tick
+            if k < 0:
+                return "stale"
+            before = history[k]
+            gap = tick - before.stamp_ns
+            if k == len(history) - 1:
+                if limit is not None and gap > limit:
+                    return "wait"
+                p.append(before.p + before.v * (gap * 1e-9))
+                v.append(before.v)
+                a.append(before.a)
+            else:
+                after = history[k + 1]
+                span = after.stamp_ns - before.stamp_ns
+                if limit is not None and span > limit:
+                    return "stale"
+                w = gap / span
+                p.append((1 - w) * before.p + w * after.p)
+                v.append((1 - w) * before.v + w * after.v)
+                a.append((1 - w) * before.a + w * after.a)
+            age = max(age, gap)
+        return np.array(p), np.array(v), np.array(a), age
+
+    def _judge(self, tick: int, now: int, p: np.ndarray, v: np.ndarray, a: np.ndarray, age: int):
+        """Judge the tick at ``tick`` (ns, race clock) at ``now``; ``(t, p, v, a, events)`` of it."""
+        t = (tick - self.race_t0_ns) * 1e-9
+        self.state_age_ns.append(age)
+        self.lag_ns.append(now - tick)
         events = self.referee.update(t, p, v)
         if self.no_plan_timeout_ns is not None:
             for i, d in enumerate(self.drones):
                 end = self.plan_end_ns[d]
-                if end is not None and now - end >= self.no_plan_timeout_ns:
+                if end is not None and tick - end >= self.no_plan_timeout_ns:
                     events += self.referee.no_valid_plan(
-                        t, i, f"{d}: no valid plan for {(now - end) * 1e-9:.2f} s (its last reference ran out)")
+                        t, i, f"{d}: no valid plan for {(tick - end) * 1e-9:.2f} s (its last reference ran out)")
         for event in events:
             self._publish_event(event)
         self.log_t.append(t)
@@ -160,6 +235,16 @@ class RefereeNode:
         self.log_progress.append(self.referee.progress.copy())
         self.log_attacker.append(self.referee.attacker)
         return t, p, v, a, events
+
+    def timing(self) -> dict:
+        """How the judging kept time (ms, p50/p90/p99/max): the interval between judged ticks (``1000 /
+        rate_hz`` but where ticks went unjudged), how long after its time each tick was judged (far more than a
+        tick: this process was starved), how far before each tick the estimates it was judged on lie (the drones
+        publish at 100 Hz: under 10 ms but for transport), and the ticks not judged (``stale_ticks``)."""
+        return {"tick_interval_ms": percentiles_ms(np.diff(self.log_t)),
+                "lag_ms": percentiles_ms(np.asarray(self.lag_ns) * 1e-9),
+                "state_age_ms": percentiles_ms(np.asarray(self.state_age_ns) * 1e-9),
+                "stale_ticks": self.stale_ticks}
 
     def _publish_event(self, event) -> None:
         self._seq += 1

@@ -21,6 +21,7 @@ import numpy as np
 import pytest
 
 from groundstation.hil_link import DroneLink
+from groundstation.hil_race import REFEREE_RATE_HZ
 from groundstation.hil_world import DronePlacement, Mesh, start_hil
 from groundstation.processes import ProcessGroup
 from onboard import protocol as P
@@ -388,6 +389,14 @@ def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     shares = hil["planner_cpu_share"]
     assert set(shares) == {f"P{i} {p['planner']}" for i, p in enumerate(result["players"])}
     assert all(0.0 < v <= 1.02 for v in shares.values()), shares   # (the two clocks are read in turn)
+    # the referee's timing, against the judged samples it saved: ticks at its rate, on states younger than the
+    # groundstation's state timeout (an older one ends the race as a lost drone)
+    t = np.load(out / "trajectories.npz")["t"]
+    judging = hil["referee"]
+    assert judging["tick_interval_ms"]["p50"] == pytest.approx(np.median(np.diff(t)) * 1e3, abs=1e-3)
+    assert judging["tick_interval_ms"]["p50"] == pytest.approx(1e3 / REFEREE_RATE_HZ, rel=0.2)
+    assert 0.0 < judging["state_age_ms"]["p50"] <= judging["state_age_ms"]["max"] < 1e3
+    assert "Referee: ticks judged" in stdout
     assert ("Winner" in stdout) or ("Draw" in stdout)
     assert not _emulator_events(out, "crash") and set(_emulator_events(out, "touchdown")) == {"d0", "d1"}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"

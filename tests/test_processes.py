@@ -1,0 +1,45 @@
+"""groundstation.processes: the niceness of the groundstation's own threads during a race."""
+
+from __future__ import annotations
+
+import os
+import threading
+
+from groundstation.processes import niceness
+
+
+def _thread_niceness() -> dict[int, int]:
+    return {int(tid): os.getpriority(os.PRIO_PROCESS, int(tid)) for tid in os.listdir("/proc/self/task")}
+
+
+def test_niceness_reaches_every_thread_and_is_undone():
+    """Inside the block every thread of the process, one started before it and one started inside it, runs at
+    the value (read back per thread from the kernel); after it, each is back at the main thread's old value.
+    A raise (+3) needs no privilege; going back down does, and is then checked too."""
+    before = os.getpriority(os.PRIO_PROCESS, 0)
+    stop = threading.Event()
+    seen: dict[str, int] = {}
+
+    def worker(name: str) -> None:
+        seen[name] = threading.get_native_id()
+        stop.wait(10.0)
+
+    early = threading.Thread(target=worker, args=("early",), daemon=True)
+    late = threading.Thread(target=worker, args=("late",), daemon=True)
+    early.start()
+    try:
+        with niceness(before + 3) as warning:
+            assert warning == ""
+            late.start()
+            while "late" not in seen or "early" not in seen:
+                stop.wait(0.01)
+            inside = _thread_niceness()
+            assert set(inside.values()) == {before + 3}, inside
+            assert {seen["early"], seen["late"]} <= set(inside)
+        if os.geteuid() == 0:   # lowering the niceness back needs the privilege (CI has it)
+            after = _thread_niceness()
+            assert set(after.values()) == {before}, after
+    finally:
+        stop.set()
+        early.join()
+        late.join()
