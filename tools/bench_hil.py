@@ -165,7 +165,7 @@ def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_laten
             "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
             "solve_ms": {f"P{i} {pl.planner}": percentiles_ms(pl.solve_times_s)
                          for i, pl in enumerate(outcome.players)},
-            "emulator": {k: emulator[k] for k in _EMULATOR_FIGURES}}
+            "referee": hil["referee"], "emulator": {k: emulator[k] for k in _EMULATOR_FIGURES}}
 
 
 def with_mocap_phase(hil_config: str | None, phase_s: float | None, work: Path) -> tuple[str | None, float]:
@@ -252,6 +252,11 @@ def main(argv: list[str] | None = None) -> int:
               f"; landed {res['landed']}")
         print("planner solve ms: " + "; ".join(f"{k} p50 {v['p50']} p99 {v['p99']} max {v['max']}"
                                                for k, v in res["solve_ms"].items()))
+        ref = res["referee"]
+        print("referee ms: " + "; ".join(f"{name} p50 {ref[key]['p50']} p99 {ref[key]['p99']} max {ref[key]['max']}"
+                                         for name, key in (("judged after its tick", "lag_ms"),
+                                                           ("on estimates older by", "state_age_ms")))
+              + f"; ticks not judged {ref['stale_ticks']}")
     print(f"emulator: {res['emulator']}")
     print(f"machine: {res['machine']}")
     if args.out:

@@ -263,7 +263,7 @@ class LMPGPlanner:
         speed = float(np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)))
         if speed > limit:
             return f"speed {speed:.2f} m/s over {limit:.3f} (R6 less the guard's margin)"
-        for which, defender in defenders if obs.ego_is_attacker else ():
+        for which, defender in defenders:
             gap = self._gap(states, defender)
             if gap < self.guard_distance:
                 return f"{gap:.2f} m from the {which} defender (R3 needs {self.guard_distance:.2f} with the margin)"
