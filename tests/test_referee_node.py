@@ -14,6 +14,7 @@ from groundstation.referee_node import RefereeNode
 from onboard.protocol import FlightMode, StateEstimate, StateFlag, loopback_endpoint, open_session, state_key
 from planners.rules import load_rules
 from planners.track import load_track
+from tests.polling import wait_until
 
 TRACK, RULES = load_track("lemniscate"), replace(load_rules("high"), laps=5)
 S0 = np.array([TRACK.start_s + 1.0, TRACK.start_s])   # drone 1 behind: the attacker
@@ -21,14 +22,6 @@ SPEED = np.array([1.5, 1.6])                           # m/s along the centre li
 _Q = np.array([1.0, 0.0, 0.0, 0.0])
 _FLAGS = StateFlag.ESTIMATE_FRESH | StateFlag.CLOCK_SYNCED | StateFlag.AIRBORNE
 
-
-def _wait(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def hold(node: RefereeNode, seconds: float) -> None:
@@ -48,7 +41,7 @@ def _fly(max_state_age_s, steps: int, silent=range(0), stall_at: int | None = No
         node = RefereeNode(ground, TRACK, RULES, ["d0", "d1"], 1, S0, 100.0, max_state_age_s=max_state_age_s,
                            max_lag_s=max_lag_s)
         pubs = [drones.declare_publisher(state_key(d)) for d in ("d0", "d1")]
-        assert _wait(lambda: all(p.matching_status.matching for p in pubs))
+        assert wait_until(lambda: all(p.matching_status.matching for p in pubs))
         origin = time.monotonic_ns()
         for k in range(steps):
             now = time.monotonic_ns()

@@ -15,6 +15,7 @@ from groundstation.recording.recorder import RaceRecorder
 from groundstation.recording.replay import PublishOptions, publish
 from groundstation.recording.zenoh_io import HIL_KEYS, ZenohTap
 from onboard.protocol import MocapPose, StateEstimate, loopback_endpoint, mocap_pose_key, open_session, state_key
+from tests.polling import wait_until
 
 
 def _free_port() -> int:
@@ -22,14 +23,6 @@ def _free_port() -> int:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
-
-def _wait(predicate, timeout_s: float = 10.0) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(0.01)
-    return predicate()
 
 
 def _traffic(n: int) -> list[tuple[str, bytes]]:
@@ -55,11 +48,11 @@ def test_tap_records_wire_traffic_and_replay_puts_it_back(tmp_path):
             open_session(connect=[loopback_endpoint(port)]) as recorder_side:
         tap = ZenohTap(recorder_side, HIL_KEYS, recorder.write_raw)
         pubs = {key: publisher_side.declare_publisher(key) for key in dict.fromkeys(k for k, _ in traffic)}
-        assert _wait(lambda: all(p.matching_status.matching for p in pubs.values()))
+        assert wait_until(lambda: all(p.matching_status.matching for p in pubs.values()))
         for key, payload in traffic:
             pubs[key].put(payload)
             time.sleep(0.002)
-        assert _wait(lambda: tap.count == len(traffic)), tap.count
+        assert wait_until(lambda: tap.count == len(traffic)), tap.count
         tap.close()
     recorder.close()
     rec = read_mcap(path)
@@ -82,7 +75,7 @@ def test_tap_records_wire_traffic_and_replay_puts_it_back(tmp_path):
         sub = listener.declare_subscriber("**", lambda s: got.append((str(s.key_expr), s.payload.to_bytes())))
         sent = publish(rec, PublishOptions(rate=10.0), connect=[loopback_endpoint(port)], wait_for_subscriber_s=10)
         assert sent == len(traffic)
-        assert _wait(lambda: len(got) == len(traffic))
+        assert wait_until(lambda: len(got) == len(traffic))
         sub.undeclare()
     assert got == in_time_order
     assert sorted(got) == sorted(traffic)
@@ -119,7 +112,7 @@ def test_a_wall_clock_race_records_referee_samples_and_wire_traffic_in_one_file(
         origin = time.monotonic_ns()
         tap = ZenohTap(groundstation, HIL_KEYS, recorder.write_raw, lambda: time.monotonic_ns() - origin)
         pub = drones.declare_publisher(state_key("drone0"))
-        assert _wait(lambda: pub.matching_status.matching)
+        assert wait_until(lambda: pub.matching_status.matching)
         for k in range(40):
             t = (time.monotonic_ns() - origin) * 1e-9
             s = s0 + speed * t
@@ -131,7 +124,7 @@ def test_a_wall_clock_race_records_referee_samples_and_wire_traffic_in_one_file(
             pub.put(msg)
             sent.append(msg)
             time.sleep(0.01)
-        assert _wait(lambda: tap.count == len(sent)), tap.count
+        assert wait_until(lambda: tap.count == len(sent)), tap.count
         tap.close()
     recorder.close()
     rec = read_mcap(path)
