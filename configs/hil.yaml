@@ -54,7 +54,7 @@ groundstation:
                                  # states 0.25-1.6 s old and gave R4 / R5 verdicts nobody earned (2026-12-18)
   referee_max_lag_s: 1.0         # a referee this far behind the race (its thread starved) ends it: its roles reach
                                  # the planners too late (as long as state_timeout_s: as bad as a silent drone).
-                                 # Check races: 1-6 ms after a tick (p50), 22-230 ms at most; beside two CPU hogs
-                                 # 0.5-5 s (docs/hil_benchmarks.md)
+                                 # Check races: 1-6 ms after a tick (p50), 22-118 ms at most, `make race` on a
+                                 # loaded machine 372 ms; beside two CPU hogs 0.5-5 s (docs/hil_benchmarks.md)
   max_clock_gap_s: 0.1           # a drone's state stamps further than this from this machine's clock at receipt
                                  # (best case): the race does not start (stamps are per-machine monotonic clocks)
