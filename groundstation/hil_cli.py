@@ -84,8 +84,8 @@ def race_hil(args, setup, out: Path, fail) -> int:
     if shares:
         print("Planners' CPU time / wall time while solving (100% = never waiting for a core; the emulator and "
               "onboard processes run at real-time priority): " + ", ".join(f"{k} {v:.0%}" for k, v in shares.items()))
-    judging = hil.get("referee", {})
-    if judging.get("state_age_ms", {}).get("max") is not None:
+    judging = hil.get("referee")
+    if judging:
         age, lag = judging["state_age_ms"], judging["lag_ms"]
         print(f"Referee: ticks judged p50 {lag['p50']} / p99 {lag['p99']} / max {lag['max']} ms after their time, on "
               f"estimates p50 {age['p50']} / p99 {age['p99']} / max {age['max']} ms older (they arrive at 100 Hz)")
