@@ -19,7 +19,7 @@ import time
 import numpy as np
 
 from planners.cost import RacingCost
-from planners.dynamics import NX, POS, THETA, VEL, VTHETA
+from planners.dynamics import ACC, NX, POS, THETA, VEL, VTHETA
 from planners.plan import Observation, Plan, PlanStatus, PlayerState, initial_state
 from planners.planner_config import PlannerConfig
 from planners.rules import Rules
@@ -167,3 +167,39 @@ def make_mpc_cvel(ctx) -> ContouringMPC:
 def make_mpc_sopt(ctx) -> ContouringMPC:
     """Registry factory of ``mpc_sopt``."""
     return ContouringMPC(ctx.track, ctx.rules, ctx.config, "sopt", ctx.timed)
+
+
+def constant_acceleration_prediction(x: np.ndarray, times: np.ndarray, v_max: float) -> np.ndarray:
+    """States (len(times) + 1, 11) of a drone keeping its current acceleration (world frame) until its speed
+    reaches ``v_max`` (m/s; then it holds its direction at that speed) or it has braked to a stop (then it
+    hovers: a braking drone does not fly backwards). A speed over ``v_max`` now is cut to ``v_max`` at once.
+
+    Positions integrate the velocity by the trapezoidal rule, exact for a constant acceleration. Progress advances
+    by the distance flown times the state's ``v_theta / |v|`` (1 from rest), so that with zero acceleration and a
+    speed within ``v_max`` this is :func:`constant_velocity_prediction`. Unlike that, it follows a drone that
+    accelerates from rest, brakes, or curves (the centripetal part of its acceleration) over a short horizon."""
+    v0 = np.asarray(x[VEL], dtype=float)
+    a = np.asarray(x[ACC], dtype=float)
+    speed0 = float(np.linalg.norm(v0))
+    ratio = float(x[VTHETA]) / speed0 if speed0 > 1e-6 else 1.0
+    out = np.zeros((len(times) + 1, NX))
+    out[:] = x
+    v, p, s, t_prev, stopped = v0.copy(), np.asarray(x[POS], dtype=float).copy(), 0.0, 0.0, False
+    for k, t in enumerate(times, start=1):
+        dt = float(t) - t_prev
+        t_prev = float(t)
+        v_next = np.zeros(3) if stopped else v + a * dt
+        if not stopped and float(v_next @ v0) < 0.0:
+            v_next, stopped = np.zeros(3), True      # braked through zero within this step
+        n = float(np.linalg.norm(v_next))
+        if n > v_max:
+            v_next *= v_max / n
+        step = 0.5 * (v + v_next) * dt
+        p = p + step
+        s += float(np.linalg.norm(step))
+        out[k, POS], out[k, VEL] = p, v_next
+        out[k, ACC] = (v_next - v) / dt if dt > 0 else 0.0
+        out[k, THETA] = x[THETA] + ratio * s
+        out[k, VTHETA] = ratio * float(np.linalg.norm(v_next))
+        v = v_next
+    return out

@@ -9,7 +9,12 @@ import numpy as np
 import pytest
 
 from planners.dynamics import NX
-from planners.mpc import ContouringMPC, SinglePlayerProblem, constant_velocity_prediction
+from planners.mpc import (
+    ContouringMPC,
+    SinglePlayerProblem,
+    constant_acceleration_prediction,
+    constant_velocity_prediction,
+)
 from planners.mpc_reference import solve_with_ipopt
 from planners.plan import Observation, PlanStatus, PlayerState
 from planners.planner_config import load_planner_config
@@ -201,6 +206,40 @@ def test_cvel_predicts_constant_velocity_and_sopt_the_opponents_own_optimum():
     res = own.solve(0.0, x_opp, np.tile([0, 0, 1e3], (20, 1)), attacker=False, collision=False, v_theta_opp=0.0)
     np.testing.assert_allclose(plan.opponent, res.xs, atol=1e-9)
     assert constant_velocity_prediction(x_opp, times[1:]).shape == (21, NX)
+
+
+def test_the_constant_acceleration_prediction_against_closed_forms():
+    """``constant_acceleration_prediction`` on 0.1 s knots against kinematics in closed form: without acceleration
+    it is the constant-velocity prediction; from rest at 2 m/s^2 with a 2 m/s limit, x = t^2 until t = 1 s, then
+    1 + 2 (t - 1); braking from 2 m/s at 4 m/s^2, it stops after 0.5 s and 0.5 m and hovers there; a drone over
+    the limit is at the limit from the first knot; progress advances by the distance flown times v_theta / |v|."""
+    times = 0.1 * np.arange(1, 21)
+    t = np.concatenate(([0.0], times))
+    x = np.zeros(NX)
+    x[0:3], x[3:6], x[9], x[10] = [1.0, -2.0, 1.5], [1.2, -0.5, 0.1], 3.0, 1.1
+    np.testing.assert_allclose(constant_acceleration_prediction(x, times, 5.0),
+                               constant_velocity_prediction(x, times), atol=1e-12)
+    rest = np.zeros(NX)
+    rest[6] = 2.0
+    xs = constant_acceleration_prediction(rest, times, 2.0)
+    expected = np.where(t <= 1.0, t**2, 1.0 + 2.0 * (t - 1.0))
+    np.testing.assert_allclose(xs[:, 0], expected, atol=1e-12)
+    np.testing.assert_allclose(xs[:, 1:3], 0.0)
+    np.testing.assert_allclose(np.linalg.norm(xs[:, 3:6], axis=1), np.minimum(2.0 * t, 2.0), atol=1e-12)
+    np.testing.assert_allclose(xs[:, 9], expected, atol=1e-12)          # from rest: v_theta / |v| counts as 1
+    braking = np.zeros(NX)
+    braking[3], braking[6], braking[10] = 2.0, -4.0, 1.0                # v_theta half the speed
+    xs = constant_acceleration_prediction(braking, times, 2.0)
+    stop = np.minimum(t, 0.5)
+    np.testing.assert_allclose(xs[:, 0], 2.0 * stop - 2.0 * stop**2, atol=1e-12)
+    np.testing.assert_allclose(xs[t >= 0.5, 3:6], 0.0, atol=1e-12)     # no flying backwards
+    np.testing.assert_allclose(xs[t > 0.55, 6:9], 0.0, atol=1e-12)     # (a knot's: that of the step to it)
+    np.testing.assert_allclose(xs[:, 9], 0.5 * xs[:, 0], atol=1e-12)
+    fast = np.zeros(NX)
+    fast[3:6] = [0.0, 2.7, 0.0]
+    xs = constant_acceleration_prediction(fast, times, 2.0)
+    np.testing.assert_allclose(np.linalg.norm(xs[1:, 3:6], axis=1), 2.0, atol=1e-12)
+    np.testing.assert_allclose(xs[1:, 1], 0.235 + 2.0 * (t[1:] - 0.1), atol=1e-12)   # (2.7 + 2) / 2 * 0.1 first
 
 
 def test_registry_builds_both_mpcs_and_rejects_unknown_names():
