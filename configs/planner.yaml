@@ -66,8 +66,14 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # 40 async races won against mpc_cvel instead of 32-35 (docs/results.md)
   projection_corridor_m: 0.5  # ... keeping the plan within this of the centre line (linearised). Without it
                           # the slowed plans missed gates (4 of 4 sync races lost by R4); 0.7: 5 of 40 won
-  predict_within_r6: true # slow the opponent network's predicted trajectory along its path to the opponent's
-                          # role speed limit (R6) before the guard and its repair use it. Off, the attacker
+  prediction: constant_acceleration  # the opponent's future that the guard checks the plan against and its
+                          # repair avoids: constant_acceleration (its measured acceleration kept up to the speed
+                          # the MPCs plan in its role; planners.mpc.constant_acceleration_prediction) or network
+                          # (its own network's strategy, a defender that blocks). 2026-12-18, 40 async races each:
+                          # vs mpc_cvel (target 1) 34-36 of 40 against 20, vs mpc_sopt 21 against 6; HIL vs
+                          # mpc_sopt, 10 seeds: 5 won against 3, one own R6 after an overtake against none
+  predict_within_r6: true # (network only) slow the opponent network's predicted trajectory along its path to
+                          # the opponent's role speed limit (R6) before the guard and its repair use it. Off, the attacker
                           # believes a defender at up to 3 m/s (limit 2) and rammed the real one in 4 of 5 HIL
                           # races within 3 s; on, 5 of 5 flew to their verdict, and lmpg won 1-2 of 40 target-1
                           # races against mpc_cvel instead of 30 in the same hour (docs/results.md)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import configs
 from planners.config import load_config, require
@@ -98,7 +99,9 @@ class LMPGGuardSettings:
     repair_time_budget_s: float   # the repair's SQP wall-clock budget (an unconverged, still unsafe one is refused)
     projection_iterations: int    # linearisations of the projection tried before the SQP (0: SQP only)
     projection_corridor_m: float  # the projection keeps the plan within this of the centre line (0: no rows)
-    predict_within_r6: bool       # the opponent's predicted trajectory slowed along its path to its role's R6 limit
+    prediction: Literal["network", "constant_acceleration"]  # the opponent's future the guard checks and repairs
+    # against: its network's strategy, or its measured acceleration kept (``constant_acceleration_prediction``)
+    predict_within_r6: bool       # the network's prediction slowed along its path to the opponent's R6 limit
     repair_at_trained_speed: bool  # the repair plans at the policy's training speed margin, not margins.speed_mps
     check_constant_velocity_defender: bool  # the attacker also keeps R3's distance from a constant-velocity defender
 

@@ -680,16 +680,17 @@ def test_the_ablation_variants_change_only_what_they_name():
     """tools/lmpg_ablation: ``lmpg_mix`` predicts with the other checkpoint's opponent network and plans with its
     own ego network; ``lmpg_cvel_prediction`` predicts p + v t; ``lmpg_cold_repair`` hands the repair zeros;
     ``lmpg_wide_prediction`` moves a predicted defender away from the centre line by the ramp it names;
-    ``lmpg_sopt_prediction`` predicts as ``mpc_sopt``."""
+    ``lmpg_sopt_prediction`` predicts as ``mpc_sopt``; ``lmpg_network_prediction`` by its opponent network."""
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.plan import Observation, PlayerState
     from planners.registry import PlannerContext, make_planner
-    from tools.lmpg_ablation import register_variants
+    from tools.lmpg_ablation import network_prediction, register_variants
 
-    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    track, rules, default = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    config = network_prediction(default)
     other = model_path("lmpg_lissajous")
     register_variants(prediction=str(other))
-    ctx = PlannerContext(track, rules, config, timed=False)
+    ctx = PlannerContext(track, rules, default, timed=False)
     shipped = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"))
     lissajous = LMPGPlanner(track, rules, config, other)
     mix, cvel = make_planner("lmpg_mix", ctx), make_planner("lmpg_cvel_prediction", ctx)
@@ -701,6 +702,10 @@ def test_the_ablation_variants_change_only_what_they_name():
     assert np.allclose(mix.predict(opp, ego, False), lissajous.predict(opp, ego, False))
     assert not np.allclose(mix.predict(opp, ego, False), shipped.predict(opp, ego, False))
     assert np.allclose(mix.strategy(0, ego, opp, True), shipped.strategy(0, ego, opp, True))
+    assert np.array_equal(make_planner("lmpg_network_prediction", ctx).predict(opp, ego, False),
+                          shipped.predict(opp, ego, False))
+    assert not np.allclose(LMPGPlanner(track, rules, default, model_path("lmpg_lemniscate")).predict(opp, ego, False),
+                           shipped.predict(opp, ego, False))
     xs = cvel.predict(opp, ego, False)
     t = shipped.model.dt * np.arange(shipped.model.horizon + 1)
     assert np.allclose(xs[:, 0:3], players[1].p + t[:, None] * players[1].v)
@@ -793,15 +798,18 @@ def test_a_prediction_slowed_to_a_speed_limit_keeps_its_path():
 def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
     """The shipped lemniscate model's opponent network predicts a defender accelerating past R6's 2 m/s from a
     HIL race's start (attacker 0.8 m behind, both accelerating): the attacker that believed it rammed the real
-    defender in 4 of 5 HIL races. With ``lmpg_guard.predict_within_r6`` (the default) the guarded planner's
-    prediction stays within the limit on every knot interval; the network's own (the guard off) does not."""
+    defender in 4 of 5 HIL races. With ``lmpg_guard.prediction: network`` and ``predict_within_r6`` the guarded
+    planner's prediction stays within the limit on every knot interval; the network's own (the guard off) does
+    not. The default prediction is the defender's measured acceleration kept up to the speed the MPCs plan."""
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.mpc import constant_acceleration_prediction
     from planners.plan import Observation, PlayerState
 
-    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
-    assert config.lmpg_guard.predict_within_r6
+    track, rules, default = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    assert default.lmpg_guard.predict_within_r6 and default.lmpg_guard.prediction == "constant_acceleration"
+    config = replace(default, lmpg_guard=replace(default.lmpg_guard, prediction="network"))
     guarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"))
     unguarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False)
     # the drones 0.52 s into `make race` (seed 2), as the referee recorded them; 1.1 s later the attacker hit R3
@@ -820,6 +828,12 @@ def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
     assert fastest(guarded.plan(obs).opponent) <= limit + 1e-9
     off = replace(config, lmpg_guard=replace(config.lmpg_guard, predict_within_r6=False))
     assert fastest(LMPGPlanner(track, rules, off, model_path("lmpg_lemniscate")).plan(obs).opponent) > limit + 0.5
+    planner = LMPGPlanner(track, rules, default, model_path("lmpg_lemniscate"))
+    kinematic = planner.plan(obs).opponent
+    opp, _ = planner._state(players[1])
+    planned = limit - default.margins.speed_mps                    # as the MPCs plan a defender: 1.75 m/s
+    np.testing.assert_array_equal(kinematic, constant_acceleration_prediction(opp, planner._times, planned))
+    assert fastest(kinematic) <= planned + 1e-9
 
 
 def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
@@ -858,13 +872,15 @@ def test_the_attacker_can_keep_clear_of_a_constant_velocity_defender_too():
     """With ``lmpg_guard.check_constant_velocity_defender`` the attacker's plan keeps R3's distance plus the
     guard's margin over the guard's horizon from the defender flying on at its measured velocity (positions
     ``p + t v``, computed here), not only from the network's prediction. The state is the HIL start of the test
-    above (the defender slower than predicted): the default plan passes 0.32 m from that defender, inside R3."""
+    above (the defender slower than predicted): checked against the network's prediction only
+    (``lmpg_guard.prediction: network``) the plan passes 0.32 m from that defender, inside R3."""
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.plan import Observation, PlayerState
+    from tools.lmpg_ablation import network_prediction
 
-    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    track, rules, config = load_track("lemniscate"), load_rules("high"), network_prediction(load_planner_config())
     players = (PlayerState(np.array([-0.973, -1.06, 1.453]), np.array([-1.495, -0.757, -0.034]),
                            np.array([-4.036, -0.922, 0.242]), -1.171),
                PlayerState(np.array([-1.708, -1.418, 1.48]), np.array([-1.248, 0.007, -0.052]),

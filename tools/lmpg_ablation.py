@@ -7,17 +7,20 @@ tournament or a race). The variants exist only in this process, so a tournament 
         --mode async --starts 10 --seed 1000 --laps 2 --workers 1 --out runs/ablation/cold_repair
 
 * ``lmpg_cold_repair``: the guard's SQP repair starts from zero inputs instead of the policy's strategy;
-* ``lmpg_cvel_prediction``: the opponent predicted at constant velocity (as ``mpc_cvel`` does) instead of by
-  the policy's opponent network;
-* ``lmpg_mix``: the ego's network from ``--ego`` and the opponent network (the prediction) from ``--prediction``
-  (checkpoint files; default the track's shipped model for both);
+* ``lmpg_cvel_prediction``: the opponent predicted at constant velocity (as ``mpc_cvel`` does) instead of at
+  constant acceleration (``lmpg_guard.prediction``'s default);
+* ``lmpg_network_prediction``: the opponent predicted by the policy's opponent network
+  (``lmpg_guard.prediction: network``, the default until 2026-12-18);
+* ``lmpg_mix``: the ego's network from ``--ego`` and the opponent network (the prediction, as
+  ``lmpg_network_prediction``) from ``--prediction`` (checkpoint files; default the track's shipped model for
+  both);
 * ``mpc_sopt_margin`` / ``mpc_cvel_margin``: the MPCs planning ``--margin`` m/s under the role's speed limit
   (the guard's repair plans at the policy's training margin, ``configs/lmpg.yaml: speed_margin_mps``);
 * ``lmpg_sopt_prediction``: the ``--ego`` checkpoint (default the shipped model) predicting the opponent as
-  ``mpc_sopt`` does (the opponent's own contouring problem, solved by the SQP) instead of by its opponent network;
-* ``lmpg_wide_prediction``: the ``--ego`` checkpoint (default the shipped model) with its prediction of a
-  defender pushed away from the centre line, by ``--widen`` m at the horizon's end (linearly from 0 at its
-  start): what the prediction matters for is the attacker's repair (its collision term).
+  ``mpc_sopt`` does (the opponent's own contouring problem, solved by the SQP);
+* ``lmpg_wide_prediction``: the ``--ego`` checkpoint (default the shipped model) with its opponent network's
+  prediction of a defender pushed away from the centre line, by ``--widen`` m at the horizon's end (linearly
+  from 0 at its start): what the prediction matters for is the attacker's repair (its collision term).
 """
 
 from __future__ import annotations
@@ -92,6 +95,11 @@ class SoptPredictionLMPG(LMPGPlanner):
         return self._sopt.predict(self._obs, self._obs.opponent)
 
 
+def network_prediction(config):
+    """``config`` with the guard predicting the opponent by its network (``lmpg_guard.prediction: network``)."""
+    return replace(config, lmpg_guard=replace(config.lmpg_guard, prediction="network"))
+
+
 def _checkpoint(path: str | None, ctx) -> Path:
     return Path(path) if path else model_path(f"lmpg_{ctx.track.name}")
 
@@ -106,8 +114,9 @@ def register_variants(ego: str | None = None, prediction: str | None = None, mar
         return make
 
     def mix(ctx):
-        planner = LMPGPlanner(ctx.track, ctx.rules, ctx.config, _checkpoint(ego, ctx), "lmpg_mix", timed=ctx.timed)
-        other = LMPGPlanner(ctx.track, ctx.rules, ctx.config, _checkpoint(prediction, ctx), "lmpg_mix_prediction",
+        config = network_prediction(ctx.config)
+        planner = LMPGPlanner(ctx.track, ctx.rules, config, _checkpoint(ego, ctx), "lmpg_mix", timed=ctx.timed)
+        other = LMPGPlanner(ctx.track, ctx.rules, config, _checkpoint(prediction, ctx), "lmpg_mix_prediction",
                             guard=False, timed=ctx.timed)
         planner._mlps[1], planner._project[1] = other._mlps[1], other._project[1]
         return planner
@@ -119,8 +128,8 @@ def register_variants(ego: str | None = None, prediction: str | None = None, mar
         return make
 
     def wide(ctx):
-        planner = WidePredictionLMPG(ctx.track, ctx.rules, ctx.config, _checkpoint(ego, ctx), "lmpg_wide_prediction",
-                                     timed=ctx.timed)
+        planner = WidePredictionLMPG(ctx.track, ctx.rules, network_prediction(ctx.config), _checkpoint(ego, ctx),
+                                     "lmpg_wide_prediction", timed=ctx.timed)
         planner.widen = widen
         return planner
 
@@ -133,6 +142,9 @@ def register_variants(ego: str | None = None, prediction: str | None = None, mar
     registry.register("lmpg_cold_repair", lmpg(ColdRepairLMPG, "lmpg_cold_repair"))
     registry.register("lmpg_cvel_prediction", lmpg(CvelPredictionLMPG, "lmpg_cvel_prediction"))
     registry.register("lmpg_mix", mix)
+    registry.register("lmpg_network_prediction", lambda ctx: LMPGPlanner(
+        ctx.track, ctx.rules, network_prediction(ctx.config), _checkpoint(None, ctx), "lmpg_network_prediction",
+        timed=ctx.timed))
     registry.register("mpc_sopt_margin", mpc("sopt"))
     registry.register("mpc_cvel_margin", mpc("cvel"))
 

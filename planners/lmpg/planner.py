@@ -2,9 +2,9 @@
 
 Each planning step encodes the state for both players, runs their networks (plain numpy) and projects each
 reference onto the actuation limits with the exact active-set QP (four 20-variable QPs, ``ChannelProjector``):
-the ego's strategy is its plan, the opponent's is the prediction. A few hundred microseconds, no autograd, one
-thread. ``lmpg`` loads the model trained for the race's track (``planners/lmpg/models/lmpg_<track>.pt``);
-``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
+the ego's strategy is its plan, the opponent's is the prediction (of the bare policy, ``guard=False``). A few
+hundred microseconds, no autograd, one thread. ``lmpg`` loads the model trained for the race's track
+(``planners/lmpg/models/lmpg_<track>.pt``); ``lmpg_gen`` the generalist trained on the ``train_*`` tracks only.
 
 **Guard** (not in the paper): a learned policy is only approximately optimal, and near a hard rule an approximation
 error loses the race on the spot. When the policy's plan, within its first ``lmpg_guard.horizon_s``
@@ -12,7 +12,11 @@ error loses the race on the spot. When the policy's plan, within its first ``lmp
 closer to the predicted defender than R3's radius plus ``collision_margin_m``, or leaves the ``corridor_m`` around
 the centre line (gates, R4; track limit, R5; ``unseen_track_corridor_m`` on a track the model was not trained on, as
 ``lmpg_gen`` races), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves: this player's cost against
-the policy's own prediction of the opponent, at the speed the MPCs plan), warm-started from the policy's strategy.
+a prediction of the opponent, at the speed the MPCs plan), warm-started from the policy's strategy. That
+prediction (``lmpg_guard.prediction``) is by default kinematic: the opponent keeps its measured acceleration up to
+its role's speed limit. The opponent network's strategy is the defender of the policy's own game, which blocks;
+an attacker checked and repaired against it followed real defenders that do not for whole lobes of the track
+(target 1: 20 of 40 races won against ``mpc_cvel`` with it, 40 of 40 kinematic; docs/results.md).
 With ``check_constant_velocity_defender`` the attacker also keeps that distance from the defender flying on at its
 measured velocity, and the repair avoids the nearer of the two. It costs an MPC solve in the steps where it
 triggers, which ``Plan.extras["guarded"]`` records (and the race log counts); it can be switched off
@@ -39,7 +43,7 @@ from planners.lmpg.encoding import ObservationSpec, encode_one, lookahead_rows
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
 from planners.lmpg.safety_projection import SafetyProjection
-from planners.mpc import SinglePlayerProblem, constant_velocity_prediction
+from planners.mpc import SinglePlayerProblem, constant_acceleration_prediction, constant_velocity_prediction
 from planners.plan import Observation, Plan, PlanStatus, initial_state
 from planners.planner_config import PlannerConfig
 from planners.rules import Rules
@@ -163,16 +167,26 @@ class LMPGPlanner:
 
     def predict(self, opp: np.ndarray, ego: np.ndarray, opp_attacks: bool,
                 opp_rows: np.ndarray | None = None) -> np.ndarray | None:
-        """The opponent's predicted states (K + 1, 11): its own network's strategy (slot 1) rolled out; None if
-        its QP fails. With the guard on (which avoids this prediction as the attacker, and repairs against it) and
-        ``lmpg_guard.predict_within_r6``, slowed along its path to the opponent's role speed limit: the network
-        predicts a defender over R6's limit in most attacking steps (p50 2.25 m/s in the first 0.5 s against its
-        2.0 limit, 4.75 over the horizon), and an attacker that believes it flies into the real one."""
+        """The opponent's predicted states (K + 1, 11), which the guard checks the plan against and repairs
+        against. With the guard on and ``lmpg_guard.prediction: constant_acceleration`` (the default), the
+        opponent keeping its measured acceleration up to the speed the repair plans at in the opponent's role (R6
+        less ``margins.speed_mps``, as the MPCs plan; :func:`~planners.mpc.constant_acceleration_prediction`): up
+        to R6's limit itself, an attacker closing on a defender accelerating from the grid expected it 0.25 m/s
+        faster than it flew and hit it in HIL. Otherwise its own network's strategy (slot 1)
+        rolled out (None if its QP fails); with the guard on and ``lmpg_guard.predict_within_r6``, slowed along its
+        path to the opponent's role speed limit: the network predicts a defender over R6's limit in most attacking
+        steps (p50 2.25 m/s in the first 0.5 s against its 2.0 limit, 4.75 over the horizon), and an attacker that
+        believes it flies into the real one. The network's defender is its Nash counterpart, which blocks: an
+        attacker repaired against it follows a defender that does not block for a whole lobe (docs/results.md)."""
+        guard = self.config.lmpg_guard
+        if self.guard and guard.prediction == "constant_acceleration":
+            return constant_acceleration_prediction(opp, self._times,
+                                                    self._repair_config.planned_speed(self.rules, opp_attacks))
         u_opp = self.strategy(1, opp, ego, opp_attacks, opp_rows)
         if u_opp is None:
             return None
         states = self.model.rollout(opp, u_opp)
-        if self.guard and self.config.lmpg_guard.predict_within_r6:
+        if self.guard and guard.predict_within_r6:
             states = slow_to_speed(states, self.model.dt, self.rules.max_speed(opp_attacks))
         return states
 
