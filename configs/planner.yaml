@@ -71,7 +71,8 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # the MPCs plan in its role; planners.mpc.constant_acceleration_prediction) or network
                           # (its own network's strategy, a defender that blocks). 2026-12-18, 40 async races each:
                           # vs mpc_cvel (target 1) 34-36 of 40 against 20, vs mpc_sopt 21 against 6; HIL vs
-                          # mpc_sopt, 10 seeds: 5 won against 3, one own R6 after an overtake against none
+                          # mpc_sopt, 20 seeds: 9 won against 4 (its seeds 1-10 from that afternoon), one own R6
+                          # after an overtake against none
   predict_within_r6: true # (network only) slow the opponent network's predicted trajectory along its path to
                           # the opponent's role speed limit (R6) before the guard and its repair use it. Off, the attacker
                           # believes a defender at up to 3 m/s (limit 2) and rammed the real one in 4 of 5 HIL
