@@ -14,9 +14,9 @@ the centre line (gates, R4; track limit, R5; ``unseen_track_corridor_m`` on a tr
 ``lmpg_gen`` races), it is repaired by the MPC's SQP (the problem ``mpc_sopt`` solves: this player's cost against
 a prediction of the opponent, at the speed the MPCs plan), warm-started from the policy's strategy. That
 prediction (``lmpg_guard.prediction``) is by default kinematic: the opponent keeps its measured acceleration up to
-its role's speed limit. The opponent network's strategy is the defender of the policy's own game, which blocks;
-an attacker checked and repaired against it followed real defenders that do not for whole lobes of the track
-(target 1: 20 of 40 races won against ``mpc_cvel`` with it, 40 of 40 kinematic; docs/results.md).
+the speed the MPCs plan in its role. The opponent network's strategy is the defender of the policy's own game,
+which blocks; an attacker checked and repaired against it followed real defenders that do not for whole lobes of
+the track (target 1: 20 of 40 races won against ``mpc_cvel`` with it, 34 of 40 kinematic; docs/results.md).
 With ``check_constant_velocity_defender`` the attacker also keeps that distance from the defender flying on at its
 measured velocity, and the repair avoids the nearer of the two. It costs an MPC solve in the steps where it
 triggers, which ``Plan.extras["guarded"]`` records (and the race log counts); it can be switched off
