@@ -44,6 +44,10 @@ from planners.track import Track
 _HISTORY = 256
 
 
+def _stamp(estimate: P.StateEstimate) -> int:
+    return estimate.stamp_ns
+
+
 class RefereeNode:
     def __init__(self, session, track: Track, rules: Rules, drones: list[str], attacker0: int,
                  start_progress, rate_hz: float = 100.0, on_sample=None, no_plan_timeout_s: float | None = None,
@@ -57,7 +61,6 @@ class RefereeNode:
         self._lock = threading.Lock()
         # each drone's recent estimates in stamp order: the ticks are judged on them, also after a stall
         self._history: dict[str, deque[P.StateEstimate]] = {d: deque(maxlen=_HISTORY) for d in drones}
-        self._stamps: dict[str, deque[int]] = {d: deque(maxlen=_HISTORY) for d in drones}
         self._dec = P.Decoder(P.StateEstimate)
         self._subs = [session.declare_subscriber(P.state_key(d), self._on_state(d)) for d in drones]
         self.no_plan_timeout_ns = None if no_plan_timeout_s is None else round(no_plan_timeout_s * 1e9)
@@ -94,7 +97,6 @@ class RefereeNode:
                     if history and msg.stamp_ns <= history[-1].stamp_ns:
                         return      # older than what this drone already said (reordered, or replayed): dropped
                     history.append(msg)
-                    self._stamps[drone].append(msg.stamp_ns)
         return callback
 
     def _on_reference(self, drone: str):
@@ -188,10 +190,10 @@ class RefereeNode:
         limit = self.max_state_age_ns
         p, v, a, age = [], [], [], 0
         for d in self.drones:
-            history, stamps = self._history[d], self._stamps[d]
+            history = self._history[d]
             if not history:
                 return "wait"                              # its first estimate may be on its way
-            k = bisect.bisect_right(stamps, tick) - 1      # the newest estimate at or before the tick
+            k = bisect.bisect_right(history, tick, key=_stamp) - 1   # the newest estimate at or before the tick
             if k < 0:
                 return "stale"
             before = history[k]
