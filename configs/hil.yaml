@@ -7,7 +7,12 @@ emulator:
   crash_speed_mps: 1.0           # a touchdown faster than this is a crash
   truth_rate_hz: 100.0           # sim/<drone>/truth
   max_catch_up_steps: 50         # physics steps done at most per wake-up when the loop fell behind
-  scheduling_priority: 10        # SCHED_FIFO priority of the emulator process (0: normal scheduling; falls back to it if refused)
+  scheduling_priority: 9         # SCHED_FIFO priority of the emulator process (0: normal scheduling; falls back to it if refused),
+                                 # below the onboard loop's (configs/onboard.yaml: 10): at each mocap frame three real-time
+                                 # processes wake on two cores, and at equal priority the second drone's pose waited
+                                 # ~0.6 ms for a core (two-drone races: capture-to-command p99 1.65-2.26 ms, 4 of 12
+                                 # drones over the 2 ms target; below it 0.84-1.25, loop jitter p99 0.41-0.93 ->
+                                 # 0.75-1.02 ms; README, Benchmarks, 2026-12-22)
   zenoh_thread_priority: 0       # SCHED_FIFO priority of its Zenoh threads (0: the loop's); 11 cut mocap latency 0.3 ms but its threads then delayed the IMU stream (onboard period jitter p99 0.3 -> 1.1 ms; tools/bench_hil)
   imu:
     rate_hz: 500.0               # HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS
