@@ -83,6 +83,17 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # defender at 1.5 m/s against the MPCs' 1.75. On 2026-12-18, same hour, target 1
                           # (lmpg vs mpc_cvel, 40 async races): 2-3 of 40 with true, 20 of 40 with false; HIL
                           # lmpg vs mpc_sopt: true lost 4 of 8 seeds by its own R3, false none of 10
+  hold_speed_in_r6_grace: false  # a new defender (lmpg has just overtaken) within R6's grace (rules:
+                          # speed_limit_grace_s, counted from its last plan as the attacker, no later than the
+                          # referee's switch): its plan may be no faster than the drone flies now, and is held to
+                          # the limit less margin_mps only from r6_grace_margin_s before the grace ends (the drones'
+                          # tracking lag, a replanning period). false: the limit from the first stage on, which no
+                          # plan meets from 2.7 m/s, so the SQP repairs every step of the first ~0.5 s after an
+                          # overtake and brakes as hard as it can. 2026-12-22, 40 async races each on the lemniscate,
+                          # true / false: vs mpc_cvel (target 1) 26 / 38 (false: 18 of them by mpc_cvel's R3 into
+                          # the braking drone), vs mpc_sopt 25 and 24 / 16 and 24; lmpg_gen vs mpc_sopt (target 2,
+                          # the four paper tracks) 7 / 8; HIL vs mpc_sopt, seeds 1-5: the same verdicts (docs/results.md)
+  r6_grace_margin_s: 0.3  # s (with hold_speed_in_r6_grace)
   check_constant_velocity_defender: false  # the attacker also keeps R3's distance (plus collision_margin_m)
                           # from the defender flying on at its measured velocity, as mpc_cvel predicts it, not
                           # only from the network's prediction (the repair then avoids the nearer of the two).

@@ -104,6 +104,8 @@ class LMPGGuardSettings:
     predict_within_r6: bool       # the network's prediction slowed along its path to the opponent's R6 limit
     repair_at_trained_speed: bool  # the repair plans at the policy's training speed margin, not margins.speed_mps
     check_constant_velocity_defender: bool  # the attacker also keeps R3's distance from a constant-velocity defender
+    hold_speed_in_r6_grace: bool  # a new defender within R6's grace is held to no faster than now (not the limit)
+    r6_grace_margin_s: float      # ... until this long before the grace ends, to the limit from then on
 
     def __post_init__(self):
         require(self.margin_mps >= 0, "margin_mps", "must be >= 0")
@@ -114,6 +116,7 @@ class LMPGGuardSettings:
         require(self.unseen_track_corridor_m >= 0, "unseen_track_corridor_m", "must be >= 0 (0: corridor_m)")
         require(self.projection_iterations >= 0, "projection_iterations", "must be >= 0 (0: the SQP repairs)")
         require(self.projection_corridor_m >= 0, "projection_corridor_m", "must be >= 0 (0: no corridor rows)")
+        require(self.r6_grace_margin_s >= 0, "r6_grace_margin_s", "must be >= 0")
 
 
 @dataclass(frozen=True)

@@ -868,6 +868,64 @@ def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
         assert np.all(np.abs(cruise - expected) < 0.1), (flag, cruise, expected)
 
 
+def test_a_new_defender_within_r6_grace_is_held_to_its_speed_now_then_to_the_limit():
+    """R6 gives a new defender ``speed_limit_grace_s`` to slow to its limit. With ``hold_speed_in_r6_grace`` the
+    guard holds it to no faster than it flies now until ``r6_grace_margin_s`` before that grace ends (counted from
+    its last plan as the attacker), to the limit less the guard's margin from then on. Scripted plans from 2.6 m/s
+    right after an overtake (the state of the test above): braking at 5 m/s^2 passes; holding 2.6 m/s passes only
+    while the deadline is past the guard's horizon; speeding up never passes; and a planner that never planned as
+    the attacker (or by default, without the hold) holds every stage to the limit, which the braking plan breaks
+    at once."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+
+    track, rules, default = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    assert not default.lmpg_guard.hold_speed_in_r6_grace
+    config = replace(default, lmpg_guard=replace(default.lmpg_guard, hold_speed_in_r6_grace=True))
+    players = (PlayerState(np.array([2.031, -1.283, 1.441]), np.array([2.212, -1.318, -0.388]),
+                           np.array([0.774, 4.113, -1.065]), 9.93),
+               PlayerState(np.array([1.33, -1.213, 1.5]), np.array([1.585, -0.773, 0.001]),
+                           np.array([0.844, 1.755, -0.002]), 9.136))
+    now = float(np.linalg.norm(players[0].v))
+    limit = rules.max_speed(False) - config.lmpg_guard.margin_mps
+    assert now > limit + 0.6
+    direction = players[0].v / now
+
+    def plan_at(speeds):                       # states (K + 1, 11) with these speeds along the drone's direction
+        states = np.zeros((len(speeds) + 1, NX))
+        states[0, 3:6] = players[0].v
+        states[1:, 3:6] = np.asarray(speeds)[:, None] * direction
+        return states
+
+    planner = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False)
+    times = planner._times
+    braking = plan_at(np.maximum(now - 5.0 * times, limit - 0.1))
+    holding = plan_at(np.full(times.size, now))
+    speeding = plan_at(now + 0.5 * times)
+    t_attacking, grace, margin = 5.25, rules.speed_limit_grace_s, config.lmpg_guard.r6_grace_margin_s
+    deadline = t_attacking + grace - margin
+    assert 0 < margin < grace and planner._guard_stages * planner.model.dt < deadline - 5.3
+    defending = Observation(5.3, 0, players, 1)
+    assert planner._unsafe(defending, braking, [])              # no switch seen: the limit from the first stage
+    planner.plan(Observation(t_attacking, 0, players, 0))        # its last plan as the attacker
+    assert planner._unsafe(defending, braking, []) == ""
+    assert planner._unsafe(defending, holding, []) == ""         # the deadline is past the guard's horizon
+    assert "within R6's grace" in planner._unsafe(defending, speeding, [])
+    late = Observation(deadline - 0.2, 0, players, 1)             # now the deadline is within the horizon
+    assert planner._unsafe(late, braking, []) == ""
+    assert "R6 less the guard's margin" in planner._unsafe(late, holding, [])
+    np.testing.assert_allclose(planner._speed_limits(late, limit),
+                               np.where(late.t + times[:planner._guard_stages] < deadline, now, limit))
+    assert planner._unsafe(Observation(t_attacking + grace, 0, players, 1), braking, [])   # the grace is over
+    planner.reset()
+    assert planner._unsafe(defending, braking, [])
+    no_grace = LMPGPlanner(track, rules, default, model_path("lmpg_lemniscate"), timed=False)
+    no_grace.plan(Observation(t_attacking, 0, players, 0))
+    assert no_grace._unsafe(defending, braking, [])
+
+
 def test_the_attacker_can_keep_clear_of_a_constant_velocity_defender_too():
     """With ``lmpg_guard.check_constant_velocity_defender`` the attacker's plan keeps R3's distance plus the
     guard's margin over the guard's horizon from the defender flying on at its measured velocity (positions

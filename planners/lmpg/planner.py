@@ -150,9 +150,11 @@ class LMPGPlanner:
         self.projected = 0          # guarded plans repaired by the projection (the rest by the SQP)
         self.guard_rejections = 0   # repairs that failed, or stopped unconverged and still unsafe: previous plan
         self.last: Plan | None = None
+        self._last_attacking_t: float | None = None   # the last plan's time (s) as the attacker: R6's grace
 
     def reset(self) -> None:
         self.last = None
+        self._last_attacking_t = None
 
     def reference(self, slot: int, ego: np.ndarray, opp: np.ndarray | None, attacker: bool,
                   rows: np.ndarray | None = None) -> np.ndarray:
@@ -199,6 +201,8 @@ class LMPGPlanner:
 
     def plan(self, obs: Observation) -> Plan:
         start = time.perf_counter()
+        if obs.ego_is_attacker:
+            self._last_attacking_t = obs.t
         ego_state, ego_rows = self._state(obs.players[obs.ego])
         opp_index = obs.opponent
         opp_state = opp_rows = None
@@ -274,9 +278,12 @@ class LMPGPlanner:
         ``defenders``: the defender's futures to keep clear of (:meth:`_defenders`; empty as the defender)."""
         g = self._guard_stages
         limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
-        speed = float(np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)))
-        if speed > limit:
-            return f"speed {speed:.2f} m/s over {limit:.3f} (R6 less the guard's margin)"
+        limits = self._speed_limits(obs, limit)
+        over = np.linalg.norm(states[1:1 + g, 3:6], axis=1) - limits
+        k = int(np.argmax(over))
+        if over[k] > 0:
+            why = "its speed now, within R6's grace" if limits[k] > limit else "R6 less the guard's margin"
+            return f"speed {over[k] + limits[k]:.2f} m/s at {self._times[k]:.2f} s over {limits[k]:.3f} ({why})"
         for which, defender in defenders:
             gap = self._gap(states, defender)
             if gap < self.guard_distance:
@@ -284,6 +291,22 @@ class LMPGPlanner:
         if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
             return f"further than {self.guard_corridor} m from the centre line"
         return ""
+
+    def _speed_limits(self, obs: Observation, limit: float) -> np.ndarray:
+        """The speed (m/s) the guard allows at each of its stages: ``limit``; with
+        ``lmpg_guard.hold_speed_in_r6_grace``, for a new defender within R6's grace (``rules.speed_limit_grace_s``
+        from its last plan as the attacker, which was before the referee's switch) its speed now, if higher, until
+        ``lmpg_guard.r6_grace_margin_s`` before the grace ends. No plan meets the limit from the first stage on when
+        the drone has just overtaken at the attacker's speed."""
+        limits = np.full(self._guard_stages, limit)
+        if (obs.ego_is_attacker or self._last_attacking_t is None
+                or not self.config.lmpg_guard.hold_speed_in_r6_grace):
+            return limits
+        hold_until = (self._last_attacking_t + self.rules.speed_limit_grace_s
+                      - self.config.lmpg_guard.r6_grace_margin_s)
+        now = float(np.linalg.norm(obs.players[obs.ego].v))
+        limits[obs.t + self._times[:self._guard_stages] < hold_until] = max(limit, now)
+        return limits
 
     def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
         """Whether any of ``positions`` (n, 3) is further than the guard's corridor from the centre line (gates
@@ -303,7 +326,8 @@ class LMPGPlanner:
         attacker = obs.ego_is_attacker
         defender = prediction[:, 0:3] if attacker and prediction is not None else None
         cfg = self._repair_config
-        return self._projection(ego_state, u_hat, us, cfg.planned_speed(self.rules, attacker), defender,
+        return self._projection(ego_state, u_hat, us, self._speed_limits(obs, cfg.planned_speed(self.rules, attacker)),
+                                defender,
                                 cfg.planned_collision_radius(self.rules),
                                 lambda xs: not self._unsafe(obs, xs, defenders),
                                 lambda p: self._centre(p, obs.players[obs.ego].progress),

@@ -69,15 +69,15 @@ class SafetyProjection:
         # 80-180 ms to say so; the guard's SQP takes over instead
         self._qp = DenseQP(n, self._c, constant_hessian=np.eye(n), fallback=False)
 
-    def __call__(self, x0: np.ndarray, u_hat: np.ndarray, us: np.ndarray, v_max: float,
+    def __call__(self, x0: np.ndarray, u_hat: np.ndarray, us: np.ndarray, v_max: float | np.ndarray,
                  defender: np.ndarray | None, radius: float, safe: Callable[[np.ndarray], bool],
                  centre: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
                  corridor_m: float = 0.0) -> np.ndarray | None:
         """Inputs (K, 4) closest to ``u_hat`` (K, 4) within the limits and the linearised rules, starting from the
-        layer's plan ``us`` (K, 4) from state ``x0`` (11,): speed at most ``v_max`` m/s; with ``defender`` (K + 1,
-        3), its predicted positions, at least ``radius`` m from them; with ``centre(positions) -> (points,
-        tangents)`` (the centre line nearest to (g, 3) positions) and ``corridor_m`` > 0, within that box around
-        it. ``safe(states) -> bool`` is the guard's own check of a rolled-out plan (K + 1, 11). None if a QP is
+        layer's plan ``us`` (K, 4) from state ``x0`` (11,): speed at most ``v_max`` m/s (or per stage, (g,)); with
+        ``defender`` (K + 1, 3), its predicted positions, at least ``radius`` m from them; with
+        ``centre(positions) -> (points, tangents)`` (the centre line nearest to (g, 3) positions) and
+        ``corridor_m`` > 0, within that box around it. ``safe(states) -> bool`` is the guard's own check of a rolled-out plan (K + 1, 11). None if a QP is
         infeasible or no iterate passes ``safe``."""
         k, g, n = self.k, self.g, _JERK * self.k
         free = self._sx @ x0                                       # (11K,): the states with J = 0
