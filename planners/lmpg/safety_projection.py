@@ -77,8 +77,8 @@ class SafetyProjection:
         layer's plan ``us`` (K, 4) from state ``x0`` (11,): speed at most ``v_max`` m/s (or per stage, (g,)); with
         ``defender`` (K + 1, 3), its predicted positions, at least ``radius`` m from them; with
         ``centre(positions) -> (points, tangents)`` (the centre line nearest to (g, 3) positions) and
-        ``corridor_m`` > 0, within that box around it. ``safe(states) -> bool`` is the guard's own check of a rolled-out plan (K + 1, 11). None if a QP is
-        infeasible or no iterate passes ``safe``."""
+        ``corridor_m`` > 0, within that box around it. ``safe(states) -> bool`` is the guard's own check of a
+        rolled-out plan (K + 1, 11). None if a QP is infeasible or no iterate passes ``safe``."""
         k, g, n = self.k, self.g, _JERK * self.k
         free = self._sx @ x0                                       # (11K,): the states with J = 0
         a0 = free[self._acc]
