@@ -1,11 +1,14 @@
-"""Predict-then-plan contouring MPC (paper Eq. 3): ``mpc_cvel`` and ``mpc_sopt``.
+"""Predict-then-plan contouring MPC (paper Eq. 3): ``mpc_cvel``, ``mpc_sopt`` and ``mpc_cacc``.
 
 Both solve the player's own problem of Eq. 2 with the opponent fixed to a prediction ``F_pred``:
 
 * ``mpc_cvel`` — the opponent moves at its current velocity (a dynamic obstacle, as Kaufmann et al. 2023);
 * ``mpc_sopt`` — the opponent follows the solution of its own single-agent contouring problem: the same
   cost (4) without the collision term, with its own role's speed limit and ``v_theta`` of the ego fixed
-  (paper Sec. VI), solved by the same SQP.
+  (paper Sec. VI), solved by the same SQP;
+* ``mpc_cacc`` — the opponent keeps its measured acceleration up to the speed the MPCs plan in its role
+  (:func:`constant_acceleration_prediction`; not in the paper): the prediction ``lmpg``'s guard checks and repairs
+  against, so that a race of ``mpc_cacc`` tells what the guard's SQP wins without the policy.
 
 The collision term is active only while the ego is the attacker (rule R3), so as defender both variants
 plan as in a time trial. Each solve is warm-started from the previous plan shifted to the new time; a
@@ -95,14 +98,15 @@ class SinglePlayerProblem:
 
 
 class ContouringMPC:
-    """``mpc_cvel`` (``prediction="cvel"``) or ``mpc_sopt`` (``prediction="sopt"``)."""
+    """``mpc_cvel`` (``prediction="cvel"``), ``mpc_sopt`` (``"sopt"``) or ``mpc_cacc`` (``"cacc"``)."""
 
     def __init__(self, track: Track, rules: Rules, config: PlannerConfig, prediction: str = "cvel",
                  timed: bool = True):
-        if prediction not in ("cvel", "sopt"):
-            raise ValueError(f"prediction must be 'cvel' or 'sopt', got {prediction!r}")
+        if prediction not in ("cvel", "sopt", "cacc"):
+            raise ValueError(f"prediction must be 'cvel', 'sopt' or 'cacc', got {prediction!r}")
         self.name = f"mpc_{prediction}"
         self.prediction = prediction
+        self.rules, self.config = rules, config
         self.ego = SinglePlayerProblem(track, rules, config, timed)
         self.opp = SinglePlayerProblem(track, rules, config, timed) if prediction == "sopt" else None
 
@@ -137,6 +141,9 @@ class ContouringMPC:
         """Predicted opponent states (K + 1, 11) over the ego's horizon."""
         opp_state = obs.players[opp_index]
         x_opp = self.ego.state_of(opp_state)
+        if self.prediction == "cacc":
+            return constant_acceleration_prediction(
+                x_opp, self.ego.times, self.config.planned_speed(self.rules, obs.attacker == opp_index))
         if self.opp is None:
             return constant_velocity_prediction(x_opp, self.ego.times)
         # The opponent's own problem without the collision term, with its role's speed limit; the ego's
@@ -167,6 +174,11 @@ def make_mpc_cvel(ctx) -> ContouringMPC:
 def make_mpc_sopt(ctx) -> ContouringMPC:
     """Registry factory of ``mpc_sopt``."""
     return ContouringMPC(ctx.track, ctx.rules, ctx.config, "sopt", ctx.timed)
+
+
+def make_mpc_cacc(ctx) -> ContouringMPC:
+    """Registry factory of ``mpc_cacc``."""
+    return ContouringMPC(ctx.track, ctx.rules, ctx.config, "cacc", ctx.timed)
 
 
 def constant_acceleration_prediction(x: np.ndarray, times: np.ndarray, v_max: float) -> np.ndarray:

@@ -38,6 +38,7 @@ Factory = Callable[[PlannerContext], Planner]
 _BUILTIN = {
     "mpc_cvel": "planners.mpc:make_mpc_cvel",
     "mpc_sopt": "planners.mpc:make_mpc_sopt",
+    "mpc_cacc": "planners.mpc:make_mpc_cacc",
     "mpg": "planners.mpg:make_mpg",
     "lmpg": "planners.lmpg.planner:make_lmpg",
     "lmpg_gen": "planners.lmpg.planner:make_lmpg_gen",

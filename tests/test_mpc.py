@@ -242,9 +242,35 @@ def test_the_constant_acceleration_prediction_against_closed_forms():
     np.testing.assert_allclose(xs[1:, 1], 0.235 + 2.0 * (t[1:] - 0.1), atol=1e-12)   # (2.7 + 2) / 2 * 0.1 first
 
 
-def test_registry_builds_both_mpcs_and_rejects_unknown_names():
+def test_registry_builds_the_mpcs_and_rejects_unknown_names():
     ctx = PlannerContext(load_track("lemniscate"), load_rules("low"), load_planner_config())
-    assert {"mpc_cvel", "mpc_sopt"} <= set(planner_names())
+    assert {"mpc_cvel", "mpc_sopt", "mpc_cacc"} <= set(planner_names())
     assert make_planner("mpc_sopt", ctx).name == "mpc_sopt"
+    assert make_planner("mpc_cacc", ctx).name == "mpc_cacc"
     with pytest.raises(KeyError, match="known planners"):
         make_planner("teleport", ctx)
+
+
+def test_mpc_cacc_predicts_the_opponent_at_constant_acceleration_up_to_its_roles_planned_speed():
+    """``mpc_cacc``'s prediction is ``constant_acceleration_prediction`` of the opponent's planner-model state, capped
+    at the speed the MPCs plan in the opponent's role (R6 less ``margins.speed_mps``); an opponent that does not
+    accelerate is predicted as ``mpc_cvel`` predicts it. Its plan is a solved contouring MPC like the others'."""
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    ctx = PlannerContext(track, rules, config, timed=False)
+    cacc, cvel = make_planner("mpc_cacc", ctx), make_planner("mpc_cvel", ctx)
+    s = 4.0
+    braking = PlayerState(track.position(s + 1.0), 2.5 * track.tangent(s + 1.0), -6.0 * track.tangent(s + 1.0),
+                          s + 1.0)
+    ego = PlayerState(track.position(s), 2.0 * track.tangent(s), np.zeros(3), s)
+    obs = Observation(0.0, 0, (ego, braking), 0)       # the opponent defends: its planned speed 1.75 m/s
+    x_opp = cacc.ego.state_of(braking)
+    expected = constant_acceleration_prediction(x_opp, cacc.ego.times, config.planned_speed(rules, False))
+    np.testing.assert_allclose(cacc.predict(obs, 1), expected, atol=1e-12)
+    speeds = np.linalg.norm(expected[1:, 3:6], axis=1)
+    assert speeds[0] < 2.5 and np.all(np.diff(speeds) <= 1e-12)    # it brakes (a constant velocity would not)
+    steady = PlayerState(braking.p, 1.5 * track.tangent(s + 1.0), np.zeros(3), s + 1.0)
+    obs = Observation(0.0, 0, (ego, steady), 0)
+    np.testing.assert_allclose(cacc.predict(obs, 1), cvel.predict(obs, 1), atol=1e-12)
+    plan = cacc.plan(obs)
+    assert plan.status is PlanStatus.OK
+    np.testing.assert_allclose(plan.opponent, cvel.predict(obs, 1), atol=1e-12)
