@@ -1,6 +1,6 @@
 """Predict-then-plan contouring MPC (paper Eq. 3): ``mpc_cvel``, ``mpc_sopt`` and ``mpc_cacc``.
 
-Both solve the player's own problem of Eq. 2 with the opponent fixed to a prediction ``F_pred``:
+Each solves the player's own problem of Eq. 2 with the opponent fixed to a prediction ``F_pred``:
 
 * ``mpc_cvel`` — the opponent moves at its current velocity (a dynamic obstacle, as Kaufmann et al. 2023);
 * ``mpc_sopt`` — the opponent follows the solution of its own single-agent contouring problem: the same
@@ -10,8 +10,8 @@ Both solve the player's own problem of Eq. 2 with the opponent fixed to a predic
   (:func:`constant_acceleration_prediction`; not in the paper): the prediction ``lmpg``'s guard checks and repairs
   against, so that a race of ``mpc_cacc`` tells what the guard's SQP wins without the policy.
 
-The collision term is active only while the ego is the attacker (rule R3), so as defender both variants
-plan as in a time trial. Each solve is warm-started from the previous plan shifted to the new time; a
+The collision term is active only while the ego is the attacker (rule R3), so as defender every variant
+plans as in a time trial. Each solve is warm-started from the previous plan shifted to the new time; a
 failed solve returns the previous plan with status FALLBACK.
 """
 

@@ -326,9 +326,8 @@ class LMPGPlanner:
         attacker = obs.ego_is_attacker
         defender = prediction[:, 0:3] if attacker and prediction is not None else None
         cfg = self._repair_config
-        return self._projection(ego_state, u_hat, us, self._speed_limits(obs, cfg.planned_speed(self.rules, attacker)),
-                                defender,
-                                cfg.planned_collision_radius(self.rules),
+        speeds = self._speed_limits(obs, cfg.planned_speed(self.rules, attacker))
+        return self._projection(ego_state, u_hat, us, speeds, defender, cfg.planned_collision_radius(self.rules),
                                 lambda xs: not self._unsafe(obs, xs, defenders),
                                 lambda p: self._centre(p, obs.players[obs.ego].progress),
                                 self.config.lmpg_guard.projection_corridor_m)
