@@ -83,6 +83,11 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # defender at 1.5 m/s against the MPCs' 1.75. On 2026-12-18, same hour, target 1
                           # (lmpg vs mpc_cvel, 40 async races): 2-3 of 40 with true, 20 of 40 with false; HIL
                           # lmpg vs mpc_sopt: true lost 4 of 8 seeds by its own R3, false none of 10
+  repair_warm_start: policy  # the repair's SQP starts from the policy's strategy (policy) or from the plan flown
+                          # so far, shifted to now, as the MPCs warm-start (previous; the policy's where there is
+                          # none). 2026-12-22, 40 async races each on the lemniscate, previous / policy: vs mpc_cvel
+                          # (target 1) 29 and 29 / 38; vs mpc_sopt 40 / 16 and 24; on lissajous, lemniscate3d and
+                          # trefoil vs mpc_sopt (30 races) 19 / 20; lmpg_gen vs mpc_sopt (target 2) 8 / 7-8
   hold_speed_in_r6_grace: false  # a new defender (lmpg has just overtaken) within R6's grace (rules:
                           # speed_limit_grace_s, counted from its last plan as the attacker, no later than the
                           # referee's switch): its plan may be no faster than the drone flies now, and is held to

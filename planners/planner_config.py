@@ -104,6 +104,8 @@ class LMPGGuardSettings:
     predict_within_r6: bool       # the network's prediction slowed along its path to the opponent's R6 limit
     repair_at_trained_speed: bool  # the repair plans at the policy's training speed margin, not margins.speed_mps
     check_constant_velocity_defender: bool  # the attacker also keeps R3's distance from a constant-velocity defender
+    repair_warm_start: Literal["policy", "previous"]  # the repair's SQP starts from the policy's strategy, or
+    # from the previous plan shifted to now (as the MPCs warm-start), the policy's where there is none
     hold_speed_in_r6_grace: bool  # a new defender within R6's grace is held to no faster than now (not the limit)
     r6_grace_margin_s: float      # ... until this long before the grace ends, to the limit from then on
 

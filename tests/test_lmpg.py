@@ -868,6 +868,42 @@ def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
         assert np.all(np.abs(cruise - expected) < 0.1), (flag, cruise, expected)
 
 
+def test_the_repair_can_start_from_the_previous_plan_instead_of_the_policys():
+    """``lmpg_guard.repair_warm_start: previous``: the guard's SQP starts from the plan flown so far, shifted to now
+    (``Plan.shifted_inputs``, as the MPCs warm-start), not from the policy's strategy. Checked against the SQP run
+    directly from each start on the same problem (untimed, so deterministic): the planner's repair is the solve
+    from the previous plan, and the two starts give different plans. The state: the post-overtake one above."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+
+    track, rules, default = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    assert default.lmpg_guard.repair_warm_start == "policy"
+    players = (PlayerState(np.array([2.031, -1.283, 1.441]), np.array([2.212, -1.318, -0.388]),
+                           np.array([0.774, 4.113, -1.065]), 9.93),
+               PlayerState(np.array([1.33, -1.213, 1.5]), np.array([1.585, -0.773, 0.001]),
+                           np.array([0.844, 1.755, -0.002]), 9.136))
+    plans = {}
+    for start in ("policy", "previous"):
+        cfg = replace(default, lmpg_guard=replace(default.lmpg_guard, repair_warm_start=start))
+        planner = LMPGPlanner(track, rules, cfg, model_path("lmpg_lemniscate"), timed=False)
+        first = planner.plan(Observation(5.3, 0, players, 1))
+        obs = Observation(5.35, 0, players, 1)
+        x0, rows = planner._state(players[0])
+        opp, _ = planner._state(players[1])
+        u_policy = planner.strategy(0, x0, opp, False, rows)
+        plan = planner.plan(obs)
+        assert first.extras["repair"] == plan.extras["repair"] == "sqp"
+        guess = u_policy if start == "policy" else first.shifted_inputs(obs.t, planner.model.horizon, x0)
+        prediction = plan.opponent
+        direct = planner._repair.solve(obs.t, x0, prediction[1:, 0:3], attacker=False, collision=False,
+                                       v_theta_opp=prediction[1:, 10], us_guess=guess)
+        np.testing.assert_allclose(plan.inputs, direct.us, atol=1e-9)
+        plans[start] = plan
+    assert np.max(np.abs(plans["policy"].inputs - plans["previous"].inputs)) > 1e-3
+
+
 def test_a_new_defender_within_r6_grace_is_held_to_its_speed_now_then_to_the_limit():
     """R6 gives a new defender ``speed_limit_grace_s`` to slow to its limit. With ``hold_speed_in_r6_grace`` the
     guard holds it to no faster than it flies now until ``r6_grace_margin_s`` before that grace ends (counted from

@@ -343,13 +343,17 @@ class LMPGPlanner:
         return np.array(points), np.array(tangents)
 
     def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
-        """The SQP's answer to this step's problem from the policy's strategy (any status)."""
+        """The SQP's answer to this step's problem (any status), from the policy's strategy ``us`` or, with
+        ``lmpg_guard.repair_warm_start: previous``, from the plan flown so far shifted to now."""
         k = self.model.horizon
         if prediction is None:
             p_opp, v_theta_opp = np.tile([0.0, 0.0, 1.0e3], (k, 1)), 0.0
         else:
             p_opp, v_theta_opp = prediction[1:, 0:3], prediction[1:, 10]
         attacker = obs.ego_is_attacker
+        if (self.config.lmpg_guard.repair_warm_start == "previous" and self.last is not None
+                and obs.t < self.last.t_end):
+            us = self.last.shifted_inputs(obs.t, k, ego_state)
         result = self._repair.solve(obs.t, ego_state, p_opp, attacker=attacker,
                                     collision=attacker and prediction is not None, v_theta_opp=v_theta_opp,
                                     us_guess=us, time_budget_s=self.config.lmpg_guard.repair_time_budget_s)
