@@ -48,6 +48,12 @@ class Violation:
         return {"player": self.player, "rule": self.rule, "t": round(self.t, 4), "detail": self.detail}
 
 
+#: The finish details of the races the referee ends itself from the states it judges (other than by laps, whose
+#: finish names its player): every other finish came from outside, through :meth:`Referee.finish`.
+VIOLATION_FINISH = "race ended by a violation"
+TIME_LIMIT_FINISH = "race time limit {} s reached"
+
+
 @dataclass(frozen=True)
 class RaceEvent:
     t: float
@@ -57,6 +63,13 @@ class RaceEvent:
 
     def to_dict(self) -> dict:
         return {"t": round(self.t, 4), "kind": self.kind, "player": self.player, "detail": self.detail}
+
+    @property
+    def external_finish(self) -> bool:
+        """A finish handed to :meth:`Referee.finish` from outside (a crash, a lost drone, a referee that fell
+        behind, a wall-clock limit): not one the referee rules from the states it judges."""
+        return (self.kind == "finish" and self.player is None and self.detail != VIOLATION_FINISH
+                and not self.detail.startswith(TIME_LIMIT_FINISH.partition("{")[0]))
 
 
 @dataclass
@@ -328,7 +341,7 @@ class Referee:
                 return
         if t >= self.rules.max_race_time_s:
             self.finished = True
-            self.finish_reason = f"race time limit {self.rules.max_race_time_s} s reached"
+            self.finish_reason = TIME_LIMIT_FINISH.format(self.rules.max_race_time_s)
             new.append(RaceEvent(t, "finish", None, self.finish_reason))
 
     def _violate(self, i: int, rule: str, t: float, detail: str, new: list[RaceEvent]) -> None:
@@ -341,7 +354,7 @@ class Referee:
         if self.violations and not self.finished:
             self.finished = True
             self.finish_reason = "violation"
-            new.append(RaceEvent(t, "finish", None, "race ended by a violation"))
+            new.append(RaceEvent(t, "finish", None, VIOLATION_FINISH))
             return True
         return False
 

@@ -255,6 +255,38 @@ def test_rulings_not_made_from_states_are_replayed_from_the_recording(recorded):
     assert judge_states(race).to_dict() == rejudge(race).result.to_dict()  # nothing external: the plain judge
 
 
+def test_a_finish_from_outside_is_replayed_from_the_recording(recorded):
+    """A race ended from outside the rules (here: the HIL referee falling behind, as on a starved machine) is
+    re-judged as the samples up to it judge, then ended at the recorded time: the same verdict as the plain judge
+    over the samples before the finish (an independent run), with the recorded finish as its last event; found
+    in the events topic or, where that missed it, in the recorded verdict's events."""
+    from dataclasses import replace
+
+    from groundstation.recording.replay import judge_states
+    from groundstation.referee import RaceEvent, judge
+
+    path, _ = recorded
+    race = race_data(read_mcap(path))
+    k = len(race.t) // 2
+    t_stop = float(race.t[k]) + 0.004                    # between two 100 Hz samples
+    stop = RaceEvent(t_stop, "finish", None, "the referee fell 1.09 s behind the race (this computer starved the "
+                     "groundstation)")
+    assert stop.external_finish
+    assert not RaceEvent(1.0, "finish", None, "race ended by a violation").external_finish
+    assert not RaceEvent(1.0, "finish", 0, "player 0 completed 1 laps").external_finish
+    before = [e for e in race.events if e.t <= t_stop]
+    plain = judge(race.track, race.rules, race.t[:k + 1], race.p[:k + 1], race.v[:k + 1], race.attacker0,
+                  race.start_progress)
+    in_topic = replace(race, events=[*before, stop], result=None)
+    in_verdict = replace(race, events=before, result={"events": [e.to_dict() for e in [*before, stop]]})
+    for doctored in (in_topic, in_verdict):
+        result = judge_states(doctored)
+        assert result.events[-1] == stop and result.events[:-1] == plain.events
+        assert (result.winner, result.reason, result.time_as_defender) == \
+            (plain.winner, plain.reason, plain.time_as_defender)
+        assert result.duration == pytest.approx(float(race.t[k]))
+
+
 def test_replay_judge_fails_on_a_doctored_recording(recorded, tmp_path):
     """Copy the recording with player 1 lifted 3 m off the track: the referee must now see R5."""
     path, _ = recorded

@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from groundstation.recording.reader import RaceData, Recording, race_data
-from groundstation.referee import RaceResult, Referee, judge
+from groundstation.referee import RaceEvent, RaceResult, Referee, judge
 
 #: Numbers in a verdict agree when within this (they are rounded to 1e-4 in ``result.json``).
 VERDICT_TOLERANCE = 2e-4
@@ -126,24 +126,33 @@ EXTERNAL_RULINGS = {"NP": "no_valid_plan"}  # left without a valid plan (grounds
 
 def judge_states(race: RaceData) -> RaceResult:
     """The referee (:func:`groundstation.referee.judge`) over the recorded samples; the recorded rulings it cannot
-    make from states (:data:`EXTERNAL_RULINGS`) are handed to it at their recorded times, as the race did."""
+    make from states (:data:`EXTERNAL_RULINGS`) are handed to it at their recorded times, as the race did, and so
+    is a recorded finish from outside (``RaceEvent.external_finish``: a crash, a lost drone, a referee that fell
+    behind), after the samples judged before it."""
     external = []
     for e in race.events:
         rule, _, detail = e.detail.partition(": ")
         method = EXTERNAL_RULINGS.get(rule) if e.kind == "violation" else None
         if method is not None and hasattr(Referee, method):
             external.append((e.t, method, e.player, detail))
-    if not external:
+    # (the verdict's list too: a finish ruled as the recording stopped can miss the events topic)
+    verdict = [RaceEvent(**e) for e in (race.result or {}).get("events", [])]
+    stop = next((e for e in [*race.events, *verdict] if e.external_finish), None)
+    if not external and stop is None:
         return judge(race.track, race.rules, race.t, race.p, race.v, race.attacker0, race.start_progress)
     ref = Referee(race.track, race.rules, race.attacker0, race.p.shape[1], race.start_progress)
     for k in range(len(race.t)):
         t = float(race.t[k])
+        if stop is not None and t > stop.t + EVENT_TOLERANCE_S:
+            break
         ref.update(t, race.p[k], race.v[k])
         for t_event, method, player, detail in external:
             if abs(t_event - t) <= EVENT_TOLERANCE_S:
                 getattr(ref, method)(t, player, detail)
         if ref.finished:
             break
+    if stop is not None:
+        ref.finish(stop.t, stop.detail)
     return ref.result()
 
 
