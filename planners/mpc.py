@@ -106,7 +106,6 @@ class ContouringMPC:
             raise ValueError(f"prediction must be 'cvel', 'sopt' or 'cacc', got {prediction!r}")
         self.name = f"mpc_{prediction}"
         self.prediction = prediction
-        self.rules, self.config = rules, config
         self.ego = SinglePlayerProblem(track, rules, config, timed)
         self.opp = SinglePlayerProblem(track, rules, config, timed) if prediction == "sopt" else None
 
@@ -143,7 +142,7 @@ class ContouringMPC:
         x_opp = self.ego.state_of(opp_state)
         if self.prediction == "cacc":
             return constant_acceleration_prediction(
-                x_opp, self.ego.times, self.config.planned_speed(self.rules, obs.attacker == opp_index))
+                x_opp, self.ego.times, self.ego.config.planned_speed(self.ego.rules, obs.attacker == opp_index))
         if self.opp is None:
             return constant_velocity_prediction(x_opp, self.ego.times)
         # The opponent's own problem without the collision term, with its role's speed limit; the ego's
