@@ -116,10 +116,26 @@ class DroneLink:
         self.wait_for(lambda: set(names) <= self.alive, timeout, f"liveliness of {', '.join(names)}")
 
     def wait_states(self, predicate, timeout: float, what: str, drones: list[str] | None = None) -> None:
-        """Until ``predicate(state)`` holds for the latest state of every drone."""
+        """Until ``predicate(state)`` holds for the latest state of every drone; a timeout names where each
+        drone that does not satisfy it stands."""
         drones = drones or self.drones
-        self.wait_for(lambda: all(self.state[d] is not None and predicate(self.state[d]) for d in drones),
-                      timeout, what)
+        try:
+            self.wait_for(lambda: all(self.state[d] is not None and predicate(self.state[d]) for d in drones),
+                          timeout, what)
+        except TimeoutError as exc:
+            with self._lock:
+                behind = [d for d in drones if self.state[d] is None or not predicate(self.state[d])]
+            raise TimeoutError(f"{exc} ({'; '.join(self.describe(d) for d in behind)})") from None
+
+    def describe(self, drone: str) -> str:
+        """Where ``drone`` stands, for a message: its mode and flags and how long ago its state came."""
+        with self._lock:
+            st, heard = self.state[drone], self.heard_ns[drone]
+        if st is None:
+            return f"{drone}: no state heard"
+        flags = "|".join(f.name for f in P.StateFlag if st.flags & f) or "none"
+        age = (time.monotonic_ns() - heard) * 1e-9
+        return f"{drone}: mode {st.mode.name}, flags {flags}, its state {age:.2f} s old"
 
     def unsynced(self) -> list[str]:
         """The drones whose latest state does not say ``CLOCK_SYNCED`` (or that were never heard)."""

@@ -19,6 +19,7 @@ from groundstation.hil_link import DroneLink
 from groundstation.hil_world import DronePlacement, Mesh, start_hil
 from groundstation.processes import ProcessGroup, free_ports
 from onboard import protocol as P
+from tests.realtime import rerun_if_the_emulator_slipped
 from tests.test_hil import _events, _land_softly, _pids_mentioning, _take_off
 from tools.zenoh_secure import access_control, write_certificates, write_secure_configs
 
@@ -153,6 +154,7 @@ class World:
         self.session.close()
 
 
+@rerun_if_the_emulator_slipped
 def test_strangers_cannot_command_inject_or_listen(tmp_path):
     """User/password mode: no credentials, and a password of another dictionary."""
     secure = tmp_path / "zenoh"
@@ -188,6 +190,7 @@ def _tls_stranger_configs(tmp_path, secure) -> dict:
     return out
 
 
+@rerun_if_the_emulator_slipped
 def test_tls_strangers_cannot_command_inject_or_listen(tmp_path):
     """mTLS mode: a TLS session without a client certificate, one with a certificate of another CA, a plain
     TCP session: no link to any node; the authorised groundstation commands the drone."""
@@ -208,6 +211,7 @@ def test_tls_strangers_cannot_command_inject_or_listen(tmp_path):
         world.close()
 
 
+@rerun_if_the_emulator_slipped
 def test_tls_wrong_roles_are_denied(tmp_path):
     """mTLS + access control: nodes of the race with their own valid certificates (planner-d1, drone d1, the
     emulator) are linked and may read d0's state, but d0 drops their commands, references and poses, and the

@@ -19,6 +19,7 @@ from groundstation.hil_world import DronePlacement, Mesh, start_hil
 from groundstation.processes import ProcessGroup
 from onboard import protocol as P
 from onboard.settings import load_onboard_config
+from tests.realtime import rerun_if_the_emulator_slipped
 from tests.test_hil import (
     _default_sigint,
     _events,
@@ -60,6 +61,7 @@ def _malformed(rng: np.random.Generator, cls, valid: bytes, n: int) -> list[byte
     return out
 
 
+@rerun_if_the_emulator_slipped
 def test_malformed_flood_on_every_key_while_hovering(tmp_path):
     """10 000 malformed payloads on each key the drone, the emulator and the groundstation subscribe to, while
     the drone hovers: nothing crashes, the drone keeps hovering within 5 cm, every payload is rejected and
@@ -113,6 +115,7 @@ def test_malformed_flood_on_every_key_while_hovering(tmp_path):
     assert not _events(link, "d0", P.SimEventKind.CRASH)
 
 
+@rerun_if_the_emulator_slipped
 def test_mocap_jumps_are_rejected_and_the_drone_lands_without_them(tmp_path):
     """A mocap that starts reporting the body 1 m off: the EKF gates those poses (never flies to them); with no
     acceptable pose the estimate goes stale and the drone lands on inertial data, softly."""
@@ -133,6 +136,7 @@ def test_mocap_jumps_are_rejected_and_the_drone_lands_without_them(tmp_path):
         _land_softly(link, "d0")
 
 
+@rerun_if_the_emulator_slipped
 def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
     """``groundstation race --world live`` flies a drone that the test started (as if it were real: it does
     not die with the groundstation); SIGKILL the groundstation mid-race (a time trial, so that no collision
@@ -218,6 +222,7 @@ def test_groundstation_killed_mid_race_drones_hover_then_land(tmp_path):
     assert not [e for evs in link.events.values() for e in evs if e.kind is P.SimEventKind.CRASH]
 
 
+@rerun_if_the_emulator_slipped
 def test_mavlink_downlink_loss_the_onboard_reports_and_lands(tmp_path):
     """The flight controller's messages stop reaching the companion for 4 s (IMU, rotor speeds, landed state):
     the onboard flags FC_LINK_LOST within fc_link_timeout_s and lands on the mocap estimate, flying thrust and
@@ -240,6 +245,7 @@ def test_mavlink_downlink_loss_the_onboard_reports_and_lands(tmp_path):
         assert not _events(link, "d0", P.SimEventKind.WATCHDOG_CUT)
 
 
+@rerun_if_the_emulator_slipped
 def test_mavlink_uplink_loss_the_flight_controller_cuts_the_motors(tmp_path):
     """The companion's commands stop reaching the flight controller: its watchdog cuts the motors just after
     0.1 s; the onboard hears the crash from the flight controller and reports it."""
@@ -253,6 +259,7 @@ def test_mavlink_uplink_loss_the_flight_controller_cuts_the_motors(tmp_path):
                          "the onboard to report the crash")
 
 
+@rerun_if_the_emulator_slipped
 def test_onboard_cpu_starvation_counts_overruns_and_safety_still_triggers(tmp_path):
     """The onboard process is stopped for 30 ms out of every 100 ms (SIGSTOP/SIGCONT: a starved CPU) while it
     hovers, and the mocap is lost meanwhile: its loop overruns are counted, the flight controller's watchdog
@@ -283,6 +290,7 @@ def test_onboard_cpu_starvation_counts_overruns_and_safety_still_triggers(tmp_pa
 
 
 @pytest.mark.parametrize(("fault", "players"), [("killed", 1), ("hung", 1), ("hung", 2)])
+@rerun_if_the_emulator_slipped
 def test_a_planner_killed_or_hung_mid_race_ends_it_with_a_reason_and_everyone_lands(tmp_path, fault, players):
     """SIGKILL (killed) or SIGSTOP (hung: alive, silent) player 0's planner process mid-race in a HIL time trial
     or a two-drone race (player 0 is the starting attacker): its drone flies its last reference to the end and
@@ -330,6 +338,7 @@ def test_a_planner_killed_or_hung_mid_race_ends_it_with_a_reason_and_everyone_la
     assert not _pids_mentioning(str(out))
 
 
+@rerun_if_the_emulator_slipped
 def test_zenoh_peer_loss_and_reconnection_are_seen_through_liveliness(tmp_path):
     """A drone's onboard process disappears from the Zenoh mesh (SIGKILL: its TCP links close) and a new one
     joins on the same ports: the groundstation sees the liveliness token go and come back, and the new
@@ -373,6 +382,7 @@ def test_zenoh_peer_loss_and_reconnection_are_seen_through_liveliness(tmp_path):
     assert not _pids_mentioning(str(tmp_path))
 
 
+@rerun_if_the_emulator_slipped
 def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands_itself(tmp_path):
     """``groundstation race --world live`` reaches its drone through a TCP relay that the test then freezes
     mid-race: a silent partition, both processes alive, no bytes through. The groundstation hears no state
@@ -438,6 +448,7 @@ def test_a_partition_from_the_drone_mid_race_ends_it_cleanly_and_the_drone_lands
     assert not _pids_left_after(str(tmp_path))              # the planners' parent-death signal
 
 
+@rerun_if_the_emulator_slipped
 def test_a_live_race_names_the_drone_that_never_synchronises_its_clock(tmp_path):
     """``groundstation race --world live`` against two drones on clocks of their own, one of which can never
     synchronise (its onboard config accepts no round trip: ``clock_sync.max_rtt_s`` 1 ns, as if every exchange
@@ -485,6 +496,7 @@ def test_a_live_race_names_the_drone_that_never_synchronises_its_clock(tmp_path)
     assert not _pids_left_after(str(tmp_path)), "a process of this test is still running"
 
 
+@rerun_if_the_emulator_slipped
 def test_a_live_race_of_drones_on_clocks_of_their_own_completes_with_a_verdict(tmp_path):
     """``groundstation race --world live`` against two drones whose computers run on clocks 3.7 s ahead of and
     12.3 s behind the ground's (``onboard run --clock-offset-s``), started by the test as if they were real:

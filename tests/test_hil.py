@@ -27,6 +27,7 @@ from groundstation.processes import ProcessGroup
 from onboard import protocol as P
 from onboard.settings import load_onboard_config
 from tests.closed_loop import TrackTrajectory
+from tests.realtime import rerun_if_the_emulator_slipped
 
 pytestmark = pytest.mark.slow
 CFG = load_onboard_config()
@@ -158,6 +159,37 @@ def test_the_groundstation_refuses_drones_on_another_clock():
         gs.close()
 
 
+def test_a_stage_that_times_out_names_the_drones_behind_it_with_their_mode_and_flags():
+    """Real Zenoh on loopback: d0 hovers and d1 has landed on a stale estimate (the onboard's safety on a machine
+    that delivered its poses late); waiting for every drone to hover times out naming d1 alone, with its mode,
+    its flags and the age of its state."""
+    mesh = Mesh()
+    gs_listen, gs_connect = mesh.next()
+    d_listen, d_connect = mesh.next()
+    gs = P.open_session(gs_listen, gs_connect)
+    drone = P.open_session(d_listen, d_connect)
+    link = DroneLink(gs, ["d0", "d1"], time_server=False)
+    try:
+        pubs = {d: P.fast_publisher(drone, P.state_key(d)) for d in ("d0", "d1")}
+        z = np.zeros(3)
+        modes = {"d0": (P.FlightMode.HOVER, P.StateFlag.ESTIMATE_FRESH | P.StateFlag.AIRBORNE),
+                 "d1": (P.FlightMode.LAND, P.StateFlag.ESTIMATE_STALE | P.StateFlag.AIRBORNE)}
+        deadline = time.monotonic() + 10
+        while time.monotonic() < deadline and any(link.state[d] is None for d in modes):
+            for d, (mode, flags) in modes.items():
+                pubs[d].put(P.StateEstimate(time.monotonic_ns(), z, z, z, np.array([1.0, 0, 0, 0]), z, 0.01, mode,
+                                            flags).encode())
+            time.sleep(0.01)
+        with pytest.raises(TimeoutError, match=r"^timed out after 0 s waiting for every drone to hover \(d1: mode "
+                                                r"LAND, flags ESTIMATE_STALE\|AIRBORNE, its state \d\.\d\d s old\)$"):
+            link.wait_states(lambda st: st.mode is P.FlightMode.HOVER, 0.2, "every drone to hover")
+    finally:
+        link.close()
+        drone.close()
+        gs.close()
+
+
+@rerun_if_the_emulator_slipped
 def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
     """A drone computer whose clock is 3.7 s ahead of the ground's and runs 1000 ppm fast (``onboard run
     --clock-offset-s --clock-rate-ppm``; 1000 ppm, an NTP daemon slewing hard, so that the rate shows within the
@@ -197,6 +229,7 @@ def test_a_drone_on_a_clock_of_its_own_synchronises_and_flies(tmp_path):
     assert sync["rtt_ms"] < 5.0
 
 
+@rerun_if_the_emulator_slipped
 def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
     """Without the time server's replies the drone fuses no mocap pose (their ground-clock stamps mean nothing to
     it): no fresh estimate, no CLOCK_SYNCED, ARM refused; a kill still acts."""
@@ -216,6 +249,7 @@ def test_a_drone_that_cannot_synchronise_its_clock_does_not_arm(tmp_path):
     assert "d0: warning: clock not synchronised after 5 s" in log and "0 replies" in log
 
 
+@rerun_if_the_emulator_slipped
 def test_hover_holds_within_5_cm(tmp_path):
     with hil(tmp_path) as (link, _, _):
         _take_off(link, "d0", 1.0)
@@ -225,6 +259,7 @@ def test_hover_holds_within_5_cm(tmp_path):
         _land_softly(link, "d0")
 
 
+@rerun_if_the_emulator_slipped
 def test_lemniscate_lap_at_3_mps(tmp_path):
     traj = TrackTrajectory("lemniscate", 3.0, ramp_s=2.0)
     p0 = traj.sample(0.0)[0]
@@ -252,6 +287,7 @@ def test_lemniscate_lap_at_3_mps(tmp_path):
         _land_softly(link, "d0")
 
 
+@rerun_if_the_emulator_slipped
 def test_reference_loss_hovers_then_lands_slower_than_1_mps(tmp_path):
     with hil(tmp_path) as (link, _, session):
         _take_off(link, "d0", 1.0)
@@ -275,6 +311,7 @@ def test_reference_loss_hovers_then_lands_slower_than_1_mps(tmp_path):
         _land_softly(link, "d0")
 
 
+@rerun_if_the_emulator_slipped
 def test_mocap_dropout_never_flies_on_a_stale_estimate(tmp_path):
     with hil(tmp_path) as (link, _, _):
         _take_off(link, "d0", 1.5)
@@ -304,6 +341,7 @@ def test_mocap_dropout_never_flies_on_a_stale_estimate(tmp_path):
     assert CFG.estimator.pose_timeout_s <= float(said.group(2)) * 1e-3 < CFG.estimator.pose_timeout_s + 0.05
 
 
+@rerun_if_the_emulator_slipped
 def test_kill_stops_the_motors_within_one_control_period(tmp_path):
     with hil(tmp_path) as (link, group, _):
         _take_off(link, "d0", 1.0)
@@ -328,6 +366,7 @@ def test_kill_stops_the_motors_within_one_control_period(tmp_path):
         assert all(0 <= part[q] <= whole[q] for q in ("p50", "p90", "p99", "max"))
 
 
+@rerun_if_the_emulator_slipped
 def test_flight_controller_watchdog_cuts_a_silent_companion(tmp_path):
     with hil(tmp_path) as (link, group, _):
         _take_off(link, "d0", 0.5)
@@ -375,6 +414,7 @@ def _finished_race(out: Path, **kwargs) -> tuple[dict, str]:
     return json.loads((out / "result.json").read_text()), stdout
 
 
+@rerun_if_the_emulator_slipped
 def test_two_drone_hil_race_completes_with_a_verdict(tmp_path):
     out = tmp_path / "race"
     result, stdout = _finished_race(out)
@@ -476,6 +516,7 @@ def test_a_planner_node_answers_the_start_warm(tmp_path):
         session.close()
 
 
+@rerun_if_the_emulator_slipped
 def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     """``lmpg`` in its own process against ``mpc_cvel``: the race finishes with a verdict, the guard's repairs are
     counted, and on the wire every reference of lmpg's drone is either a repair (the whole 2 s horizon) or the
@@ -540,6 +581,7 @@ def _check_recording(path: Path, result: dict) -> None:
     assert 0 <= min(wire) < 0.1e9 and max(wire) > race.t[-1] * 1e9
 
 
+@rerun_if_the_emulator_slipped
 def test_ctrl_c_lands_and_stops_every_process(tmp_path):
     out = tmp_path / "race"
     proc = _race_cli(out)
