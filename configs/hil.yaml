@@ -13,6 +13,12 @@ emulator:
                                  # ~0.6 ms for a core (two-drone races: capture-to-command p99 1.65-2.26 ms, 4 of 12
                                  # drones over the 2 ms target; below it 0.84-1.25, loop jitter p99 0.41-0.93 ->
                                  # 0.75-1.02 ms; README, Benchmarks, 2026-12-22)
+  catch_up_priority: 11          # SCHED_FIFO priority while the loop catches up more than an IMU period (0: none): above
+                                 # the onboard loops, whose wake-up on each caught-up tick's IMU frame preempted every
+                                 # tick of the catch-up at 9. With 20 % of each core stolen in 20 ms bursts
+                                 # (tools/cpu_thief.py), 4 races each: poses published up to 7-24 ms late against
+                                 # 10-175 ms, no clock slip against 2 in one race; unloaded, 1-7 catch-ups a race
+                                 # and the same latencies (docs/hil_benchmarks.md, 2026-12-22)
   zenoh_thread_priority: 0       # SCHED_FIFO priority of its Zenoh threads (0: the loop's); 11 cut mocap latency 0.3 ms but its threads then delayed the IMU stream (onboard period jitter p99 0.3 -> 1.1 ms; tools/bench_hil)
   imu:
     rate_hz: 500.0               # HIGHRES_IMU and ACTUATOR_OUTPUT_STATUS
@@ -49,6 +55,11 @@ groundstation:
   groundstation_nice: -10        # this process's niceness while racing (its referee and drone link): at 0 it got
                                  # 3 % of a core behind the planners once and ended a race "d0 lost (no state for
                                  # 1.30 s)" (2026-12-18; the referee's judged state age is in result.json)
+  groundstation_priority: 0      # SCHED_FIFO priority of this process's threads while racing (0: none, niceness
+                                 # only), below the emulator's. 5 kept the referee on time on a machine with 10-15 %
+                                 # of its cores stolen (judged after its tick p99 0.2-21 ms against 38-868 ms, where
+                                 # 1 s ends a race), and unloaded (0.3-11 ms against 3-118) but the planners, which
+                                 # it then preempts, solved 30 % slower (p50 over 6 races each; docs/hil_benchmarks.md)
   state_timeout_s: 1.0           # racing, a drone whose state (100 Hz) has not arrived for this long is lost:
                                  # the race ends (the referee would judge a stale, extrapolated state). Zenoh's
                                  # lease alone takes 10 s; 0.3 s ended a race here at load 5 (the groundstation

@@ -39,7 +39,7 @@ import numpy as np
 import configs
 from groundstation.hil_link import DroneLink
 from groundstation.hil_world import DronePlacement, Mesh, start_hil
-from groundstation.processes import ProcessGroup, niceness
+from groundstation.processes import ProcessGroup, niceness, realtime_threads
 from groundstation.race import PlayerLog, RaceLog, RaceOutcome, RaceSetup
 from groundstation.referee_node import RefereeNode
 from onboard import protocol as P
@@ -66,6 +66,7 @@ class HilRaceSettings:
     process_stop_timeout_s: float
     planner_nice: int
     groundstation_nice: int
+    groundstation_priority: int
     state_timeout_s: float
     referee_max_state_age_s: float
     referee_max_lag_s: float
@@ -78,6 +79,7 @@ class HilRaceSettings:
             require(getattr(self, name) > 0, name, "must be positive")
         require(-20 <= self.planner_nice <= 19, "planner_nice", "must be in -20..19")
         require(-20 <= self.groundstation_nice <= 19, "groundstation_nice", "must be in -20..19")
+        require(0 <= self.groundstation_priority <= 98, "groundstation_priority", "must be in 0..98 (0: none)")
 
 
 def load_hil_race_settings(path: str | Path | None = None) -> HilRaceSettings:
@@ -182,9 +184,11 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             race_wall0 = time.monotonic()
             # the race itself with this process (its Zenoh threads, the referee's) as far ahead of the machine's
             # other work as the planners: at nice 0 it once got 3 % of a core behind them and lost a drone's state
-            with niceness(settings.groundstation_nice) as warning:
-                if warning:
-                    print(f"groundstation: warning: {warning}", file=sys.stderr)
+            with (niceness(settings.groundstation_nice) as warning,
+                  realtime_threads(settings.groundstation_priority) as rt_warning):
+                for w in (warning, rt_warning):
+                    if w:
+                        print(f"groundstation: warning: {w}", file=sys.stderr)
                 referee.start()
                 _watch(link, referee, drones, group, rules, options, settings)
             race_wall = time.monotonic() - race_wall0

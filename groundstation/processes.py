@@ -73,6 +73,44 @@ def niceness(value: int):
                 set_all(before)
 
 
+@contextlib.contextmanager
+def realtime_threads(priority: int):
+    """Every thread of this process at SCHED_FIFO ``priority`` inside the block (0: leave the scheduling alone),
+    then each back to the scheduling it had (a thread started inside the block, which inherits the priority, to
+    normal scheduling). Yields '' or, if the system refused (no real-time privilege), a warning: the block then runs
+    as before."""
+    if priority <= 0:
+        yield ""
+        return
+
+    def threads() -> list[int]:
+        return [int(tid) for tid in os.listdir("/proc/self/task")]
+
+    before: dict[int, tuple[int, os.sched_param]] = {}
+    for tid in threads():
+        with contextlib.suppress(ProcessLookupError):   # a thread that ended meanwhile
+            before[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid))
+
+    def restore() -> None:
+        for tid in threads():
+            with contextlib.suppress(ProcessLookupError, OSError):
+                os.sched_setscheduler(tid, *before.get(tid, (os.SCHED_OTHER, os.sched_param(0))))
+
+    warning = ""
+    try:
+        for tid in threads():
+            with contextlib.suppress(ProcessLookupError):
+                os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        warning = f"real-time priority {priority} refused ({exc}); running with normal scheduling"
+        restore()
+    try:
+        yield warning
+    finally:
+        if not warning:
+            restore()
+
+
 def free_ports(n: int, kind: int = socket.SOCK_STREAM) -> list[int]:
     """``n`` distinct ports that are free on 127.0.0.1 now (TCP or UDP, all held open while choosing)."""
     socks = []

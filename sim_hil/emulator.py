@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import heapq
 import json
+import os
 import select
 import signal
 import sys
@@ -111,6 +112,8 @@ class Emulator:
         self.pose_delay_ns: deque = deque(maxlen=200_000)    # a pose's put: how late after capture + latency
         self.slips = 0
         self.ticks = 0
+        self.boosts = 0             # catch-ups run at catch_up_priority
+        self._can_boost = cfg.catch_up_priority > 0
 
     def _fault_callback(self, drone: _Drone):
         def callback(sample) -> None:
@@ -174,6 +177,9 @@ class Emulator:
                 if self._next_frame_ns <= next_tick:  # the frames of the lost time are lost
                     skipped = (next_tick - self._next_frame_ns) // self._frame_period_ns + 1
                     self._next_frame_ns += skipped * self._frame_period_ns
+            # more than a period behind: catch up above the onboard loops, whose wake-ups on each caught-up
+            # tick's IMU frame would otherwise preempt every tick of it (the world must not fall behind)
+            boosted = self._boost() if now - next_tick >= period else None
             while next_tick <= now:
                 # Commands that arrive during a period act from the next tick on: causal, as a flight
                 # controller's motor update, where integrating up to the tick afterwards applied them early.
@@ -187,8 +193,28 @@ class Emulator:
                 self.ticks += 1
                 self._integrate(dt, sub, now, next_tick)
                 next_tick += period
+            if boosted is not None:
+                os.sched_setscheduler(0, *boosted)
             if len(self.lateness_ns) > 200_000:
                 del self.lateness_ns[:100_000]
+
+    def _boost(self) -> tuple | None:
+        """The loop's thread at ``catch_up_priority``; its scheduling before (to restore), or None where there is
+        no boost: none configured, or a loop that does not run real-time (configured off, refused, or in a test's
+        thread) and so has nothing to be above."""
+        if not self._can_boost:
+            return None
+        before = (os.sched_getscheduler(0), os.sched_getparam(0))
+        if before[0] != os.SCHED_FIFO:
+            self._can_boost = False
+            return None
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.cfg.catch_up_priority))
+        except OSError:
+            self._can_boost = False
+            return None
+        self.boosts += 1
+        return before
 
     def _integrate(self, dt: float, substeps: int, now: int, t_from: int) -> None:
         """Every body one IMU period further, from ``t_from`` (ns; ``substeps`` physics steps of ``dt``) with the
@@ -272,8 +298,9 @@ class Emulator:
     def metrics(self) -> dict:
         late = np.asarray(self.lateness_ns, dtype=float) * 1e-6
         pct = (lambda q: round(float(np.percentile(late, q)), 4)) if late.size else (lambda q: None)
-        return {"ticks": self.ticks, "slips": self.slips, "tick_lateness_ms": {"p50": pct(50), "p99": pct(99),
-                "max": round(float(late.max()), 4) if late.size else None},
+        return {"ticks": self.ticks, "slips": self.slips, "catch_up_boosts": self.boosts,
+                "tick_lateness_ms": {"p50": pct(50), "p99": pct(99),
+                                     "max": round(float(late.max()), 4) if late.size else None},
                 # ticks whose sensor frames went out more than one IMU period late: sent back to back with the next
                 "late_ticks": int(np.sum(late > self._period_ns * 1e-6)),
                 "pose_publish_delay_ms": _pct(self.pose_delay_ns),

@@ -73,6 +73,7 @@ class EmulatorConfig:
     truth_rate_hz: float
     max_catch_up_steps: int
     scheduling_priority: int
+    catch_up_priority: int
     zenoh_thread_priority: int
     imu: ImuSettings
     flight_controller: FlightControllerSettings
@@ -84,6 +85,8 @@ class EmulatorConfig:
         require(self.truth_rate_hz > 0, "truth_rate_hz", "must be positive")
         require(self.max_catch_up_steps >= 1, "max_catch_up_steps", "must be >= 1")
         require(0 <= self.scheduling_priority <= 99, "scheduling_priority", "must be in 0..99 (0: normal)")
+        require(self.catch_up_priority == 0 or self.scheduling_priority < self.catch_up_priority <= 99,
+                "catch_up_priority", "must be 0 (none) or above scheduling_priority, at most 99")
         require(0 <= self.zenoh_thread_priority <= 99, "zenoh_thread_priority", "must be in 0..99 (0: the loop's)")
         ratio = 1.0 / (self.imu.rate_hz * self.physics_dt_s)
         require(abs(ratio - round(ratio)) < 1e-6 and round(ratio) >= 1, "imu.rate_hz",

@@ -5,11 +5,14 @@ link over UDP on loopback; the slow ticks are the emulator's own integration mad
 
 from __future__ import annotations
 
+import os
+import resource
 import socket
 import threading
 import time
 
 import numpy as np
+import pytest
 
 from groundstation.processes import free_ports
 from onboard import protocol as P
@@ -65,3 +68,58 @@ def test_a_commanded_drone_keeps_its_motors_while_the_emulator_catches_up():
     assert "watchdog_cut" not in kinds and fc.armed, emu.events
     assert fc.commands_received > 100                         # read while behind (about 500 were sent)
     assert np.mean(emu.lateness_ns) * 1e-9 > period_s      # it was behind: ticks late on average
+
+
+@pytest.mark.parametrize("realtime", [True, False])
+def test_a_real_time_emulator_catches_up_above_its_priority_and_returns_to_it(realtime):
+    """A loop at SCHED_FIFO ``scheduling_priority`` that stalled (one tick took 30 IMU periods, as when the machine
+    stopped it) runs the ticks it owes at ``catch_up_priority`` (what the kernel says the thread runs at, read
+    during the catch-up) and is back at its own priority after; a loop that does not run real-time (refused, or
+    configured off) is never raised."""
+    cfg = load_emulator_config()
+    assert cfg.catch_up_priority > cfg.scheduling_priority > 0
+    if realtime and os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] < cfg.catch_up_priority:
+        pytest.skip("no real-time privilege here")
+    fc_port, comp_port = free_ports(2, kind=socket.SOCK_DGRAM)
+    session = P.open_session()
+    emu = Emulator(cfg, load_vehicle(cfg.vehicle), [DroneSpec("d0", (0.0, 0.0, 0.0), 0.0, fc_port, comp_port)],
+                   session)
+    period_s = 1.0 / cfg.imu.rate_hz
+    integrate = emu._integrate
+    seen: list[tuple[int, int]] = []      # (policy, priority) of the loop's thread at each tick
+    stalled = threading.Event()
+
+    def watched_integrate(*args):
+        seen.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+        if len(seen) == 50 and not stalled.is_set():
+            stalled.set()
+            time.sleep(30 * period_s)
+        integrate(*args)
+
+    emu._integrate = watched_integrate
+    after: list[tuple[int, int]] = []
+
+    def run():
+        if realtime:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(cfg.scheduling_priority))
+        emu.run()
+        after.append((os.sched_getscheduler(0), os.sched_getparam(0).sched_priority))
+
+    loop = threading.Thread(target=run)
+    try:
+        loop.start()
+        deadline = time.monotonic() + 5
+        while len(seen) < 120 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        emu.request_stop()
+        loop.join(5)
+        emu.close()
+        session.close()
+    own = (os.SCHED_FIFO, cfg.scheduling_priority) if realtime else (os.SCHED_OTHER, 0)
+    boosted = (os.SCHED_FIFO, cfg.catch_up_priority)
+    assert stalled.is_set() and len(seen) >= 120
+    assert seen[:50] == [own] * 50                   # on time: its own priority
+    assert boosted in seen[50:] if realtime else boosted not in seen
+    assert seen[-1] == own and after == [own]        # back after the catch-up
+    assert emu.boosts >= 1 if realtime else emu.boosts == 0

@@ -1,11 +1,14 @@
-"""groundstation.processes: the niceness of the groundstation's own threads during a race."""
+"""groundstation.processes: the niceness and real-time priority of the groundstation's own threads during a race."""
 
 from __future__ import annotations
 
 import os
+import resource
 import threading
 
-from groundstation.processes import niceness
+import pytest
+
+from groundstation.processes import niceness, realtime_threads
 
 
 def _thread_niceness() -> dict[int, int]:
@@ -39,6 +42,49 @@ def test_niceness_reaches_every_thread_and_is_undone():
         if os.geteuid() == 0:   # lowering the niceness back needs the privilege (CI has it)
             after = _thread_niceness()
             assert set(after.values()) == {before}, after
+    finally:
+        stop.set()
+        early.join()
+        late.join()
+
+
+def _thread_scheduling() -> dict[int, tuple[int, int]]:
+    return {int(tid): (os.sched_getscheduler(int(tid)), os.sched_getparam(int(tid)).sched_priority)
+            for tid in os.listdir("/proc/self/task")}
+
+
+@pytest.mark.skipif(os.geteuid() != 0 and resource.getrlimit(resource.RLIMIT_RTPRIO)[0] < 5,
+                    reason="no real-time privilege here")
+def test_realtime_threads_reaches_every_thread_and_is_undone():
+    """``groundstation_priority``: inside the block every thread, one started before it and one inside it, runs at
+    SCHED_FIFO 5 (read back per thread from the kernel); after it each is back at its own scheduling (the one
+    started inside at normal scheduling); 0 leaves the scheduling alone."""
+    stop = threading.Event()
+    seen: dict[str, int] = {}
+
+    def worker(name: str) -> None:
+        seen[name] = threading.get_native_id()
+        stop.wait(10.0)
+
+    early = threading.Thread(target=worker, args=("early",), daemon=True)
+    late = threading.Thread(target=worker, args=("late",), daemon=True)
+    early.start()
+    normal = (os.SCHED_OTHER, 0)
+    try:
+        before = _thread_scheduling()
+        with realtime_threads(0) as warning:
+            assert warning == "" and _thread_scheduling() == before
+        with realtime_threads(5) as warning:
+            assert warning == ""
+            late.start()
+            while "late" not in seen or "early" not in seen:
+                stop.wait(0.01)
+            inside = _thread_scheduling()
+            assert set(inside.values()) == {(os.SCHED_FIFO, 5)}, inside
+            assert {seen["early"], seen["late"]} <= set(inside)
+        after = _thread_scheduling()
+        assert all(after[t] == before.get(t, normal) for t in after), (before, after)
+        assert after[seen["late"]] == normal
     finally:
         stop.set()
         early.join()

@@ -43,13 +43,14 @@ from groundstation.outputs import write_json_atomic
 from groundstation.processes import ProcessGroup
 from onboard import protocol as P
 from onboard.node import _pct
+from tools.cpu_thief import CpuThief
 
 ROWS = (("loop period", "period_ms"), ("loop period jitter", "period_jitter_ms"), ("control compute", "compute_ms"),
         ("mocap-to-command", "mocap_to_command_ms"), ("  capture to callback", "mocap_transport_ms"),
         ("mocap arrival-to-command", "mocap_arrival_to_command_ms"), ("  callback to loop", "mocap_arrival_to_loop_ms"),
         ("  EKF pose fusion", "pose_fusion_ms"),
         ("reference latency", "reference_latency_ms"), ("mocap-to-idle-process", "mocap_to_bench_process_ms"))
-_EMULATOR_FIGURES = ("ticks", "slips", "late_ticks", "tick_lateness_ms", "pose_publish_delay_ms")
+_EMULATOR_FIGURES = ("ticks", "slips", "catch_up_boosts", "late_ticks", "tick_lateness_ms", "pose_publish_delay_ms")
 TARGETS = {"period_jitter_ms": ("p99", 1.0), "mocap_to_command_ms": ("p99", 2.0), "reference_latency_ms": ("p50", 0.3)}
 
 
@@ -219,8 +220,16 @@ def main(argv: list[str] | None = None) -> int:
         p.add_argument("--keep", default=None, help="keep the process logs and metrics in this folder")
         p.add_argument("--hil-config", default=None, help="emulator settings (default configs/hil.yaml)")
         p.add_argument("--onboard-config", default=None, help="onboard settings (default configs/onboard.yaml)")
+        p.add_argument("--steal", type=float, default=0.0, metavar="FRACTION",
+                       help="take this share of every core away meanwhile, as a throttling VM host does "
+                            "(tools/cpu_thief.py; needs real-time privileges)")
+        p.add_argument("--steal-period", type=float, default=0.1, metavar="S", help="in bursts of this period, s")
     args = parser.parse_args(argv)
-    with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp:
+    try:
+        thief = CpuThief(args.steal, args.steal_period)
+    except ValueError as exc:
+        parser.error(str(exc))
+    with tempfile.TemporaryDirectory(prefix="bench_hil_") as tmp, thief:
         work = Path(args.keep) if args.keep else Path(tmp)
         work.mkdir(parents=True, exist_ok=True)
         if args.kind == "onboard":
@@ -240,7 +249,8 @@ def main(argv: list[str] | None = None) -> int:
             res = bench_race(args.players, args.laps, args.seed, args.track, args.mocap_latency, work, hil_config,
                              args.onboard_config)
             res["mocap_phase_s"] = phase_s
-    res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2)}
+    res["machine"] = {"cpus": os.cpu_count(), "load_1min": round(os.getloadavg()[0], 2),
+                      "stolen": {"fraction": args.steal, "period_s": args.steal_period} if args.steal else None}
     if "runs" in res:
         print("by mocap phase (ms):")
         print(phase_summary(res["runs"]))
