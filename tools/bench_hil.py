@@ -161,6 +161,7 @@ def bench_race(players: list[str], laps: int, seed: int, track: str, mocap_laten
     emulator = json.loads((out / "emulator-metrics.json").read_text())
     return {"kind": "race", "players": players, "laps": laps, "seed": seed, "track": track,
             "mocap_latency_s": mocap_latency_s, "winner": outcome.result.winner, "reason": outcome.result.reason,
+            "finish": next((e.detail for e in outcome.result.events if e.kind == "finish"), None),
             "race_s": hil["timings_s"].get("race_s"), "timings_s": hil["timings_s"], "cpu_percent": hil["cpu_percent"],
             "crashes": hil["crashes"], "landed": hil["landed"],
             "metrics": {k: v for k, v in hil["metrics"].items() if k.startswith("onboard")},
@@ -258,8 +259,8 @@ def main(argv: list[str] | None = None) -> int:
         print(table(res["metrics"]))
     print("CPU per process (100% = one core): " + ", ".join(f"{k} {v}%" for k, v in res["cpu_percent"].items()))
     if args.kind == "race":
-        print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}); crashes {res['crashes'] or 'none'}"
-              f"; landed {res['landed']}")
+        print(f"race: {res['race_s']} s, winner {res['winner']} ({res['reason']}: {res['finish']}); crashes "
+              f"{res['crashes'] or 'none'}; landed {res['landed']}")
         print("planner solve ms: " + "; ".join(f"{k} p50 {v['p50']} p99 {v['p99']} max {v['max']}"
                                                for k, v in res["solve_ms"].items()))
         ref = res["referee"]
