@@ -183,7 +183,8 @@ def run_hil_race(setup: RaceSetup, options: HilOptions) -> RaceOutcome:
             own0 = time.process_time()   # this process: the referee node's thread and the drone link
             race_wall0 = time.monotonic()
             # the race itself with this process (its Zenoh threads, the referee's) as far ahead of the machine's
-            # other work as the planners: at nice 0 it once got 3 % of a core behind them and lost a drone's state
+            # other work as the planners: at nice 0 it once got 3 % of a core behind them and lost a drone's state;
+            # groundstation_priority > 0 puts it ahead of them (configs/hil.yaml: what that costs them)
             with (niceness(settings.groundstation_nice) as warning,
                   realtime_threads(settings.groundstation_priority) as rt_warning):
                 for w in (warning, rt_warning):

@@ -8,7 +8,8 @@ act from the next tick on, as a flight controller's motor update does). The moca
 clock, ``phase_s`` after the IMU's samples: a frame's pose is the body's at the frame's instant (interpolated
 between the two physics steps around it), published over Zenoh ``latency_s`` after that instant. When the machine
 stalls the loop it catches up (at most ``max_catch_up_steps`` steps at once, then it slips the clock and counts
-the slip).
+the slip), at ``catch_up_priority``: above the onboard loops, whose control steps on each caught-up tick's IMU frame
+would otherwise preempt the catch-up all along (the world it stands for never falls behind).
 
     sim_hil run --drone d0:0,0,0:14550:14551 --drone d1:1,0,0:14552:14553 --zenoh-listen tcp/127.0.0.1:7447
 """
