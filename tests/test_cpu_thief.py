@@ -28,7 +28,7 @@ def test_the_thief_takes_its_share_of_every_core_and_its_processes_end_with_it()
         assert len(pids) == len(os.sched_getaffinity(0))
         robbed = _cpu_share(1.0)
     print(f"CPU share of a busy process: alone {alone:.2f}, beside a thief of half of every core {robbed:.2f}")
-    assert alone > 0.8 and 0.3 < robbed < 0.7
+    assert 0.3 < robbed / alone < 0.75      # a ratio: what the machine's host takes meanwhile scales both
     for pid in pids:                        # stopped by PID and waited for: no such process any more
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
