@@ -13,7 +13,7 @@ from groundstation.race import RaceSetup, run_race
 from planners.cost import N_TRACK, N_W, stage_cost_function
 from planners.dynamics import NU, NX
 from planners.mcp import natural_residual, solve_mcp
-from planners.mpc_reference import IpoptReference
+from planners.mpc_reference import IpoptReference, solve_with_ipopt
 from planners.mpg import MPGPlanner
 from planners.plan import Observation, PlanStatus, PlayerState
 from planners.planner_config import load_planner_config
@@ -110,6 +110,12 @@ def _recorded_states(speed: str, n: int, seed: int):
                                     for j in range(2)), int(log.attacker[k])) for k in picks]
 
 
+def _ipopt_cost(mcp, player, ctx, u0: np.ndarray) -> float:
+    """The cost IPOPT reaches on ``player``'s own problem from ``u0`` (its solver built once per problem: a build
+    costs as much as ~2 solves)."""
+    return solve_with_ipopt(mcp.problem.sqp, player.x0, u0, ctx, tol=1e-9).cost
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("speed", ["high", "low"])
 def test_each_players_plan_is_a_best_response(speed):
@@ -136,17 +142,16 @@ def test_each_players_plan_is_a_best_response(speed):
         mcp, z = planner._last_mcp, planner._last_z
         trajectories, costs = mcp.trajectories(z), mcp.costs(z)
         for i in range(2):
-            reference = IpoptReference(mcp.problem.sqp, tol=1e-9)
             player = mcp.players[i]
             ctx = type(player.ctx)(np.ascontiguousarray(trajectories[1 - i][1:, 0:3]), player.ctx.weights)
             u_eq = mcp.inputs(z, i)
             margin = 1e-4 * abs(costs[i]) + 1e-6
             local = [u_eq, u_eq + rng.normal(scale=1.0, size=u_eq.shape), u_eq + rng.normal(scale=3.0, size=u_eq.shape)]
-            best_local = min(reference.solve(player.x0, u0, ctx).cost for u0 in local)
+            best_local = min(_ipopt_cost(mcp, player, ctx, u0) for u0 in local)
             assert best_local >= costs[i] - margin, (
                 f"state {n}, player {i} ({'attacker' if player.attacker else 'defender'}): IPOPT found "
                 f"{best_local:.6f} < {costs[i]:.6f} next to the equilibrium")
-            if reference.solve(player.x0, np.zeros_like(u_eq), ctx).cost < costs[i] - margin:
+            if _ipopt_cost(mcp, player, ctx, np.zeros_like(u_eq)) < costs[i] - margin:
                 better_elsewhere.append((n, i))
             players_checked += 1
     assert converged >= 25, f"the MCP converged on only {converged} of {len(states)} states"
