@@ -2,7 +2,9 @@
 
 Latency: a race of two mpc_cvel players is recorded (so the states are the ones a race visits); every planner
 answers that sequence from both players' seats (``tools.bench_planners.solve_sequence``), one thread, budgets on
-as in async mode. Ratios are to mpc_cvel, run in the same process.
+as in async mode. Ratios are to mpc_cvel, run in the same process. ``repaired``: the plans ``lmpg``'s guard did
+not fly as the policy made them (its SQP or projection replaced them): the guarded planner's latency is the
+repair's wherever that count is high.
 
 Throughput: gradient steps per second of simultaneous gradient play (``groundstation.train.Trainer.update``) on
 one epoch's rollout data, at the configured batch size, one thread; and rollout states per second.
@@ -117,14 +119,14 @@ def main(argv=None) -> int:
     base = next((r for r in rows if r["planner"] == "mpc_cvel"), None)
     print(f"\nSolve times on {len(obs_seq)} race states ({args.track}, {args.speed}), both seats, one thread")
     head = (f"{'planner':28s} {'solves':>6s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} "
-            f"{'failures':>8s} {'p50/cvel':>8s}")
+            f"{'failures':>8s} {'repaired':>8s} {'p50/cvel':>8s}")
     print(head)
     print("-" * len(head))
     for r in rows:
         s = r["solve_time_ms"]
         ratio = f"{s['p50'] / base['solve_time_ms']['p50']:.3f}" if base else "-"
         print(f"{r['planner'][:28]:28s} {r['solves']:6d} {s['p50']:8.3f} {s['p90']:8.3f} {s['p99']:8.3f} "
-              f"{s['max']:8.3f} {r['failures']:8d} {ratio:>8s}")
+              f"{s['max']:8.3f} {r['failures']:8d} {r['repaired']:8d} {ratio:>8s}")
     if training:
         print(f"\nTraining ({args.track}, from scratch, one thread): {training['steps_per_s']} gradient steps/s "
               f"at batch {training['batch_size']} ({training['samples_per_s']} samples/s); rollouts "

@@ -37,7 +37,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", help="write the table as JSON here")
     args = parser.parse_args(argv)
     cfg = load_planner_config()
-    merged = {name: {"times": [], "cpu": [], "iterations": [], "statuses": []} for name in args.planners}
+    merged = {name: {"times": [], "cpu": [], "iterations": [], "statuses": [], "repairs": []} for name in args.planners}
     per_race = []
     states = 0
     for track in args.tracks:

@@ -46,8 +46,10 @@ def observations(log: RaceLog, stride: int) -> list[tuple[float, tuple[PlayerSta
 
 
 def solve_sequence(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:
-    """Raw per-solve records of planner ``name`` answering ``obs_seq`` from every player's seat."""
-    times, cpu, iters, statuses = [], [], [], []
+    """Raw per-solve records of planner ``name`` answering ``obs_seq`` from every player's seat: wall and thread
+    time (s), iterations, status and how the plan was repaired (``lmpg``'s guard: "sqp" or "projection"; ""
+    for a plan flown as its planner made it)."""
+    times, cpu, iters, statuses, repairs = [], [], [], [], []
     for ego in range(players):
         planner = make_planner(name, ctx)
         planner.reset()
@@ -59,7 +61,8 @@ def solve_sequence(name: str, ctx: PlannerContext, obs_seq, players: int) -> dic
             cpu.append(time.thread_time() - c0)
             iters.append(plan.iterations)
             statuses.append(plan.status.value)
-    return {"times": times, "cpu": cpu, "iterations": iters, "statuses": statuses}
+            repairs.append(str((plan.extras or {}).get("repair", "")))
+    return {"times": times, "cpu": cpu, "iterations": iters, "statuses": statuses, "repairs": repairs}
 
 
 def summarise(name: str, records: dict) -> dict:
@@ -67,7 +70,8 @@ def summarise(name: str, records: dict) -> dict:
     failures = sum(s in (PlanStatus.FALLBACK.value, PlanStatus.FAILED.value) for s in statuses)
     return {"planner": name, "solves": len(records["times"]), "solve_time_ms": percentiles_ms(records["times"]),
             "cpu_time_ms": percentiles_ms(records["cpu"]), "mean_iterations": float(np.mean(records["iterations"])),
-            "failures": int(failures), "statuses": {s: statuses.count(s) for s in sorted(set(statuses))}}
+            "failures": int(failures), "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
+            "repaired": sum(bool(r) for r in records.get("repairs", []))}
 
 
 def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:
