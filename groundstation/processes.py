@@ -43,6 +43,11 @@ def die_with_parent(parent_pid: int) -> None:
         os._exit(1)
 
 
+def _thread_ids() -> list[int]:
+    """The kernel thread ids of this process's threads now (Linux schedules each on its own)."""
+    return [int(tid) for tid in os.listdir("/proc/self/task")]
+
+
 @contextlib.contextmanager
 def niceness(value: int):
     """Every thread of this process at niceness ``value`` inside the block, then back to the main thread's value
@@ -53,9 +58,9 @@ def niceness(value: int):
     before = os.getpriority(os.PRIO_PROCESS, 0)
 
     def set_all(v: int) -> None:
-        for tid in os.listdir("/proc/self/task"):
+        for tid in _thread_ids():
             with contextlib.suppress(ProcessLookupError):   # a thread that ended meanwhile
-                os.setpriority(os.PRIO_PROCESS, int(tid), v)
+                os.setpriority(os.PRIO_PROCESS, tid, v)
 
     warning = ""
     try:
@@ -83,22 +88,19 @@ def realtime_threads(priority: int):
         yield ""
         return
 
-    def threads() -> list[int]:
-        return [int(tid) for tid in os.listdir("/proc/self/task")]
-
     before: dict[int, tuple[int, os.sched_param]] = {}
-    for tid in threads():
+    for tid in _thread_ids():
         with contextlib.suppress(ProcessLookupError):   # a thread that ended meanwhile
             before[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid))
 
     def restore() -> None:
-        for tid in threads():
+        for tid in _thread_ids():
             with contextlib.suppress(ProcessLookupError, OSError):
                 os.sched_setscheduler(tid, *before.get(tid, (os.SCHED_OTHER, os.sched_param(0))))
 
     warning = ""
     try:
-        for tid in threads():
+        for tid in _thread_ids():
             with contextlib.suppress(ProcessLookupError):
                 os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
     except (OSError, AttributeError) as exc:
