@@ -996,3 +996,59 @@ def test_the_attacker_can_keep_clear_of_a_constant_velocity_defender_too():
     plan = checked.plan(obs)
     assert plan.status.value == "ok" and plan.extras["guarded"]
     assert min(gaps(plan)) >= checked.guard_distance
+
+
+def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_student_to_them(tmp_path):
+    """tools/lmpg_distill: each label is the teacher's SQP repair of that seat's plan (what ``lmpg`` with its guard
+    repairing every plan flies from that seat), on the seat's own planner-model state, and a plan the default guard
+    accepts as it is; and a short fit brings the student's strategy closer to the labels than the teacher's."""
+    from dataclasses import replace
+
+    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.plan import Observation, PlayerState
+    from tools.lmpg_distill import REPAIR_EVERY_STEP_MPS, fit_student, teacher_labels
+
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    teacher = model_path("lmpg_lemniscate")
+    rng = np.random.default_rng(5)
+    n, s = 4, np.array([1.0, 3.0, 6.5, 9.0])
+    gap = np.array([0.6, 0.9, 1.2, 0.5])
+    p = np.stack([[track.position(a), track.position(a + g)] for a, g in zip(s, gap, strict=True)])
+    v = np.stack([[1.8 * track.tangent(a), 1.6 * track.tangent(a + g)] for a, g in zip(s, gap, strict=True)])
+    states = {"t": np.arange(n) * 0.05, "p": p, "v": v, "a": rng.normal(scale=2.0, size=(n, 2, 3)),
+              "progress": np.stack([s, s + gap], axis=1), "attacker": np.array([0, 1, 0, 1])}
+    x, y, ok = teacher_labels(teacher, "lemniscate", states, workers=1)
+    assert ok.all()
+    every = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=REPAIR_EVERY_STEP_MPS))
+    direct = LMPGPlanner(track, rules, every, teacher, timed=False)
+    bare = LMPGPlanner(track, rules, config, teacher, guard=False, timed=False)
+    guarded = LMPGPlanner(track, rules, config, teacher, timed=False)
+    model = config.point_mass()
+    before = after = 0.0
+    for b in range(n):
+        players = tuple(PlayerState(p[b, i], v[b, i], states["a"][b, i], float(states["progress"][b, i]))
+                        for i in range(2))
+        for ego in range(2):
+            direct.reset()
+            plan = direct.plan(Observation(float(states["t"][b]), ego, players, int(states["attacker"][b])))
+            assert plan.extras["repair"] == "sqp"
+            assert np.array_equal(y[b, ego], plan.inputs)
+            assert np.allclose(x[b, ego], direct._state(players[ego])[0])
+            other = x[b, 1 - ego]
+            att = bool(states["attacker"][b] == ego)
+            # a plan the default guard would fly as it is (R6 less its margin, R3 from the predicted defender)
+            obs = Observation(float(states["t"][b]), ego, players, int(states["attacker"][b]))
+            defenders = guarded._defenders(obs, other, guarded.predict(other, x[b, ego], not att))
+            assert guarded._unsafe(obs, model.rollout(x[b, ego], y[b, ego]), defenders) == "", (b, ego)
+            before += float(np.sum((bare.strategy(0, x[b, ego], other, att) - y[b, ego]) ** 2))
+    # both seats of every state, as the tool fits them
+    xx, yy = np.concatenate([x, x[:, ::-1]]), np.concatenate([y, y[:, ::-1]])
+    aa = np.concatenate([states["attacker"], 1 - states["attacker"]])
+    history = fit_student(teacher, ["lemniscate"], [xx], [yy], [aa], tmp_path, passes=30, seed=0, log=lambda _: None)
+    assert history[-1] < history[0]
+    student = LMPGPlanner(track, rules, config, tmp_path / "checkpoint.pt", guard=False, timed=False)
+    for b in range(n):
+        for ego in range(2):
+            att = bool(states["attacker"][b] == ego)
+            after += float(np.sum((student.strategy(0, x[b, ego], x[b, 1 - ego], att) - y[b, ego]) ** 2))
+    assert after < 0.5 * before, (before, after)

@@ -1,0 +1,237 @@
+"""Distil ``lmpg``'s guarded planner into its own networks: an experiment on issue 4's targets 1 and 3
+(docs/results.md, "Distilling the guard into the policy").
+
+The shipped ``lmpg`` wins target 1 with plans that are, nine in ten, its guard's SQP repair (warm-started by the
+policy, against the opponent predicted at constant acceleration), and so its latency is the SQP's. Here a student
+network is fitted to that SQP's answers on the states races visit, in rounds of DAgger:
+
+1. race the student (round 0: the teacher) against ``--opponent`` in the fast world, async mode, ``--seeds``
+   starts from ``--seed`` on (roles swapped; other seeds than the targets' 0-19), and keep every player's state
+   at each 50 ms planning step;
+2. label each state from both seats with the teacher's guard repairing every plan (``lmpg_guard.margin_mps``
+   5 m/s: every plan is "over" R6 less the margin, so the SQP answers every state; ``timed=False``, no wall-clock
+   budget, so the labels do not depend on the machine's load);
+3. fit both networks of the student (starting from the previous round's) on all labels so far, each state from
+   both seats (the planner flies network 0 from either), by the warm start's least squares in the inputs
+   (``groundstation.warm_start.fit``).
+
+``--model lmpg_gen`` distils the generalist the same way on the four ``train_*`` tracks (against ``mpc_sopt``,
+target 2's opponent), and evaluates it on the paper's tracks, which it never saw. Each round writes
+``OUT/round_<r>/checkpoint.pt``, ``states_<track>.npz`` and ``labels_<track>.npz``. ``--eval-starts N`` then races
+the last student (``lmpg@CHECKPOINT``) against the opponent, 2 N races a track, and prints the tournament's table.
+
+    python -m tools.lmpg_distill --out runs/distill --rounds 5 --eval-starts 20
+    python -m tools.lmpg_distill --model lmpg_gen --out runs/distill_gen --rounds 3 --seeds 5 --eval-starts 5
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")
+
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import time  # noqa: E402
+from concurrent.futures import ProcessPoolExecutor  # noqa: E402
+from dataclasses import replace  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from groundstation.outputs import atomic_path  # noqa: E402
+
+#: the guard's margin (m/s) under R6 at which every plan counts as too fast: the teacher's SQP answers each state
+REPAIR_EVERY_STEP_MPS = 5.0
+_PLANNING_STRIDE = 5     # world steps (10 ms) per planning step of the fast world (50 ms)
+
+
+def _race_states(job) -> tuple[dict, str]:
+    model, checkpoint, opponent, track, seed, swap, laps = job
+    import torch
+
+    from groundstation.race import RaceSetup, run_race
+    from sim_hil.execution import ExecutionMode
+
+    torch.set_num_threads(1)
+    out = run_race(RaceSetup((f"{model}@{checkpoint}", opponent), track, "high", ExecutionMode("async"), seed=seed,
+                             swap=swap, laps=laps))
+    log, k = out.log, slice(None, None, _PLANNING_STRIDE)
+    r = out.result
+    states = {"t": log.t[k], "p": log.p[k], "v": log.v[k], "a": log.a[k], "progress": log.progress[k],
+              "attacker": log.attacker[k]}
+    return states, (f"{track} seed {seed}{' swapped' if swap else ''}: winner {r.winner} ({r.reason}) after "
+                    f"{r.duration:.1f} s")
+
+
+def race_states(model: str, checkpoint: Path, opponent: str, tracks: list[str], seeds: range, laps: int,
+                workers: int, log=print) -> list[dict[str, np.ndarray]]:
+    """Per track, every player's state at each planning step of the races of ``model@checkpoint`` against
+    ``opponent`` (``t`` (N,), ``p`` / ``v`` / ``a`` (N, 2, 3), ``progress`` (N, 2), ``attacker`` (N,)), one race per
+    seed and role assignment."""
+    jobs = [(model, checkpoint, opponent, track, s, swap, laps) for track in tracks for s in seeds
+            for swap in (False, True)]
+    if workers <= 1:
+        results = [_race_states(j) for j in jobs]
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            results = list(pool.map(_race_states, jobs))
+    for _, line in results:
+        log(f"  race {line}")
+    per = len(jobs) // len(tracks)
+    return [{key: np.concatenate([r[0][key] for r in results[i * per:(i + 1) * per]]) for key in results[0][0]}
+            for i in range(len(tracks))]
+
+
+def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    teacher, track_name, chunk = job
+    import torch
+
+    from planners.lmpg.planner import LMPGPlanner
+    from planners.plan import Observation, PlanStatus, PlayerState
+    from planners.planner_config import load_planner_config
+    from planners.rules import load_rules
+    from planners.track import load_track
+
+    torch.set_num_threads(1)
+    track, rules, config = load_track(track_name), load_rules("high"), load_planner_config()
+    config = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=REPAIR_EVERY_STEP_MPS))
+    planner = LMPGPlanner(track, rules, config, Path(teacher), "lmpg_teacher", timed=False)
+    n, k = len(chunk["t"]), planner.model.horizon
+    x, y, ok = np.zeros((n, 2, 11)), np.zeros((n, 2, k, 4)), np.ones(n, dtype=bool)
+    for b in range(n):
+        players = tuple(PlayerState(chunk["p"][b, i], chunk["v"][b, i], chunk["a"][b, i],
+                                    float(chunk["progress"][b, i])) for i in range(2))
+        for ego in range(2):
+            planner.reset()
+            plan = planner.plan(Observation(float(chunk["t"][b]), ego, players, int(chunk["attacker"][b])))
+            x[b, ego] = planner._state(players[ego])[0]
+            y[b, ego] = plan.inputs
+            # a state the SQP did not solve is left out, never a policy plan in its place
+            ok[b] &= plan.status is PlanStatus.OK and (plan.extras or {}).get("repair") == "sqp"
+        ok[b] &= bool(np.isfinite(y[b]).all())
+    return x, y, ok
+
+
+def teacher_labels(teacher: Path, track: str, states: dict[str, np.ndarray], workers: int,
+                   chunk: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The teacher's repair of every state from both seats: planner-model states ``x`` (N, 2, 11), inputs ``y``
+    (N, 2, K, 4) (seat ``i``'s plan when player ``i`` is the ego) and which states both seats solved (N,)."""
+    n = len(states["t"])
+    jobs = [(teacher, track, {key: v[a:a + chunk] for key, v in states.items()}) for a in range(0, n, chunk)]
+    if workers <= 1:
+        parts = [_label_chunk(j) for j in jobs]
+    else:
+        with ProcessPoolExecutor(workers) as pool:
+            parts = list(pool.map(_label_chunk, jobs))
+    return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
+
+
+def load_student(trainer, checkpoint: Path) -> None:
+    """The two networks of ``checkpoint`` into ``trainer``'s game (shipped models carry no optimiser state)."""
+    import torch
+
+    data = torch.load(checkpoint, map_location="cpu", weights_only=False)
+    for net, state in zip(trainer.game.nets, data["networks"], strict=True):
+        state = dict(state)
+        if state["scale"].numel() != 4:   # checkpoints before the output basis stored the scale per stage
+            state["scale"] = state["scale"].reshape(-1, 4)[0]
+        net.load_state_dict(state)
+
+
+def fit_student(start: Path, tracks: list[str], x: list[np.ndarray], y: list[np.ndarray], attacker: list[np.ndarray],
+                out: Path, passes: int, seed: int, config: str | None = None, log=print) -> list[float]:
+    """Both networks of ``start`` fitted to the labels of each track (``groundstation.warm_start.fit``, inputs
+    only; ``config``: the LMPG settings of ``start``'s network, default ``configs/lmpg.yaml``), saved as
+    ``out/checkpoint.pt`` with the training's metadata (its tracks: ``tracks``); the loss per pass."""
+    from groundstation.train import Trainer, TrainSetup
+    from groundstation.warm_start import fit
+
+    trainer = Trainer(TrainSetup(tuple(tracks), "high", seed, str(out), epochs=0, eval_every=0, quiet=True,
+                                 config=config))
+    load_student(trainer, start)
+    ws = replace(trainer.settings.training.warm_start, passes=passes)
+    history = fit(trainer.game, x, attacker, y, ws, trainer.settings.training.batch_size,
+                  np.random.default_rng(seed), None)
+    log(f"  fit {sum(len(a) for a in x)} states, {passes} passes: |du/limit|^2 {history[0]:.3f} -> {history[-1]:.3f}")
+    trainer._save(out / "checkpoint.pt")
+    return history
+
+
+def _save(path: Path, **arrays) -> None:
+    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        np.savez(fh, **arrays)
+
+
+_PAPER_TRACKS = ["lemniscate", "lissajous", "lemniscate3d", "trefoil"]
+_TRAIN_TRACKS = ["train_hill", "train_oval", "train_peanut", "train_slalom"]
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="lmpg_distill", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--model", choices=("lmpg", "lmpg_gen"), default="lmpg",
+                        help="lmpg: one track's model (default); lmpg_gen: the generalist, on the train_* tracks")
+    parser.add_argument("--tracks", nargs="+", default=None,
+                        help="where the races and labels are (default: lemniscate; lmpg_gen: the train_* tracks)")
+    parser.add_argument("--teacher", default=None, help="checkpoint (default: the shipped model)")
+    parser.add_argument("--opponent", default=None, help="default: mpc_cvel (lmpg), mpc_sopt (lmpg_gen)")
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--seeds", type=int, default=10,
+                        help="starts per round and track (each raced twice, roles swapped)")
+    parser.add_argument("--seed", type=int, default=100, help="the first start's seed (targets use 0-19)")
+    parser.add_argument("--laps", type=int, default=2)
+    parser.add_argument("--passes", type=int, default=20)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--eval-starts", type=int, default=0,
+                        help="then race the last student from this many starts per evaluation track")
+    parser.add_argument("--eval-tracks", nargs="+", default=None,
+                        help="default: the training track (lmpg), the paper's four tracks (lmpg_gen)")
+    args = parser.parse_args(argv)
+    from configs import CONFIG_DIR
+    from planners.lmpg.planner import model_path
+
+    gen = args.model == "lmpg_gen"
+    tracks = args.tracks or (_TRAIN_TRACKS if gen else ["lemniscate"])
+    if not gen and len(tracks) != 1:
+        parser.error("--model lmpg learns one track: give one in --tracks (or --model lmpg_gen)")
+    teacher = Path(args.teacher) if args.teacher else model_path("lmpg_gen" if gen else f"lmpg_{tracks[0]}")
+    opponent = args.opponent or ("mpc_sopt" if gen else "mpc_cvel")
+    config = str(CONFIG_DIR / "lmpg_gen.yaml") if gen else None
+    out = Path(args.out)
+    student = teacher
+    data: list[list[tuple]] = [[] for _ in tracks]
+    started = time.perf_counter()
+    for r in range(args.rounds):
+        folder = out / f"round_{r}"
+        folder.mkdir(parents=True, exist_ok=True)
+        print(f"round {r}: racing {args.model}@{student} against {opponent} on {', '.join(tracks)}")
+        seeds = range(args.seed + r * args.seeds, args.seed + (r + 1) * args.seeds)
+        per_track = race_states(args.model, student, opponent, tracks, seeds, args.laps, args.workers)
+        for tid, (track, states) in enumerate(zip(tracks, per_track, strict=True)):
+            _save(folder / f"states_{track}.npz", **states)
+            t0 = time.perf_counter()
+            x, y, ok = teacher_labels(teacher, track, states, args.workers)
+            _save(folder / f"labels_{track}.npz", x=x, y=y, ok=ok, attacker=states["attacker"])
+            print(f"  {track}: the teacher labelled {ok.sum()} of {len(ok)} states in {time.perf_counter() - t0:.0f} s")
+            # the planner flies network 0 from either seat (network 1 is its opponent prediction): both networks
+            # learn every label, the state seen from each seat
+            a = states["attacker"][ok]
+            data[tid] += [(x[ok], y[ok], a), (x[ok][:, ::-1], y[ok][:, ::-1], 1 - a)]
+        stacked = [[np.concatenate([d[i] for d in track_data]) for track_data in data] for i in range(3)]
+        fit_student(student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes, args.seed, config)
+        student = folder / "checkpoint.pt"
+    print(f"{args.rounds} rounds in {time.perf_counter() - started:.0f} s; the student: {student}")
+    if args.eval_starts > 0:
+        from groundstation.cli import main as groundstation
+
+        eval_tracks = args.eval_tracks or (_PAPER_TRACKS if gen else tracks)
+        return groundstation(["tournament", "--players", f"{args.model}@{student}", opponent, "--tracks",
+                              *eval_tracks, "--mode", "async", "--starts", str(args.eval_starts), "--laps",
+                              str(args.laps), "--workers", str(args.workers), "--out", str(out / "evaluation")])
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
