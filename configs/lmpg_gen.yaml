@@ -7,6 +7,7 @@ network:
     lookahead_points: 8     # centre-line points ahead (paper: 3, which reach 2.25 m of a 6 m horizon)
     spacing_m: 0.75         # paper: 0.75 m
     world_position: false   # unseen tracks: the arena position means nothing there
+    opponent_acceleration: false  # also the opponent's acceleration (not in the paper; tools/lmpg_distill.py)
 training:
   epochs: 0                 # Alg. 1 epochs after the warm start (0: the shipped recipe; see docs/results.md)
   episodes_per_epoch: 16

@@ -149,6 +149,12 @@ def test_encoding_is_invariant_to_moving_and_turning_the_scene():
         b = _transform_states(a, rot, shift)
         np.testing.assert_allclose(encode(base, a[0][None], a[1][None], [True]),
                                    encode(moved, b[0][None], b[1][None], [True]), atol=1e-6)
+        with_acc = ObservationSpec(opponent_acceleration=True)
+        h_a = encode(base, a[0][None], a[1][None], [True], with_acc)
+        np.testing.assert_allclose(h_a, encode(moved, b[0][None], b[1][None], [True], with_acc), atol=1e-6)
+        # the opponent's acceleration, turned into the ego frame: its length and vertical part are kept
+        acc = h_a[0, 6:9] / h_a[0, 6:9].dot(h_a[0, 6:9]) ** 0.5 * np.linalg.norm(a[1, 6:9])
+        assert acc[2] == pytest.approx(a[1, 8], abs=1e-9)
     flip = np.diag([1.0, -1.0, -1.0])
     flipped = _transformed_track(base, flip, np.zeros(3))
     a = _random_states(rng, base)
@@ -157,7 +163,8 @@ def test_encoding_is_invariant_to_moving_and_turning_the_scene():
     assert not np.allclose(h_a[0, 21:24], h_b[0, 21:24])  # the acceleration relative to gravity differs
 
 
-@pytest.mark.parametrize("spec", [ObservationSpec(), ObservationSpec(5, 0.75, True)])
+@pytest.mark.parametrize("spec", [ObservationSpec(), ObservationSpec(5, 0.75, True),
+                                  ObservationSpec(4, 0.5, False, True)])
 def test_one_state_encoding_equals_the_batch_encoding(spec):
     """The planner's one-state path (``encode_one``, matrix products on one frame) and the training's batch path
     (``encode``, einsums over frames) give the same H, with and without an opponent (a time trial)."""

@@ -17,7 +17,9 @@ network is fitted to that SQP's answers on the states races visit, in rounds of 
 
 ``--model lmpg_gen`` distils the generalist the same way on the four ``train_*`` tracks (against ``mpc_sopt``,
 target 2's opponent), and evaluates it on the paper's tracks, which it never saw. Each round writes
-``OUT/round_<r>/checkpoint.pt``, ``states_<track>.npz`` and ``labels_<track>.npz``. ``--eval-starts N`` then races
+``OUT/round_<r>/checkpoint.pt``, ``states_<track>.npz`` and ``labels_<track>.npz``. ``--student-config F`` fits
+fresh networks of the LMPG settings ``F`` in round 0 instead of the teacher's (another observation, say
+``opponent_acceleration``). ``--eval-starts N`` then races
 the last student (``lmpg@CHECKPOINT``) against the opponent, 2 N races a track, and prints the tournament's table.
 
     python -m tools.lmpg_distill --out runs/distill --rounds 5 --eval-starts 20
@@ -140,17 +142,20 @@ def load_student(trainer, checkpoint: Path) -> None:
         net.load_state_dict(state)
 
 
-def fit_student(start: Path, tracks: list[str], x: list[np.ndarray], y: list[np.ndarray], attacker: list[np.ndarray],
-                out: Path, passes: int, seed: int, config: str | None = None, log=print) -> list[float]:
-    """Both networks of ``start`` fitted to the labels of each track (``groundstation.warm_start.fit``, inputs
-    only; ``config``: the LMPG settings of ``start``'s network, default ``configs/lmpg.yaml``), saved as
+def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: list[np.ndarray],
+                attacker: list[np.ndarray], out: Path, passes: int, seed: int, config: str | None = None,
+                log=print) -> list[float]:
+    """Both networks of ``start`` (None: fresh networks of ``config``) fitted to the labels of each track
+    (``groundstation.warm_start.fit``, inputs only; ``config``: the LMPG settings of the student's network, default
+    ``configs/lmpg.yaml``), saved as
     ``out/checkpoint.pt`` with the training's metadata (its tracks: ``tracks``); the loss per pass."""
     from groundstation.train import Trainer, TrainSetup
     from groundstation.warm_start import fit
 
     trainer = Trainer(TrainSetup(tuple(tracks), "high", seed, str(out), epochs=0, eval_every=0, quiet=True,
                                  config=config))
-    load_student(trainer, start)
+    if start is not None:
+        load_student(trainer, start)
     ws = replace(trainer.settings.training.warm_start, passes=passes)
     history = fit(trainer.game, x, attacker, y, ws, trainer.settings.training.batch_size,
                   np.random.default_rng(seed), None)
@@ -176,6 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--tracks", nargs="+", default=None,
                         help="where the races and labels are (default: lemniscate; lmpg_gen: the train_* tracks)")
     parser.add_argument("--teacher", default=None, help="checkpoint (default: the shipped model)")
+    parser.add_argument("--student-config", default=None,
+                        help="LMPG settings YAML of a fresh student network (e.g. another observation); default: "
+                             "the student starts from the teacher's networks")
     parser.add_argument("--opponent", default=None, help="default: mpc_cvel (lmpg), mpc_sopt (lmpg_gen)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=10,
@@ -198,7 +206,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error("--model lmpg learns one track: give one in --tracks (or --model lmpg_gen)")
     teacher = Path(args.teacher) if args.teacher else model_path("lmpg_gen" if gen else f"lmpg_{tracks[0]}")
     opponent = args.opponent or ("mpc_sopt" if gen else "mpc_cvel")
-    config = str(CONFIG_DIR / "lmpg_gen.yaml") if gen else None
+    config = args.student_config or (str(CONFIG_DIR / "lmpg_gen.yaml") if gen else None)
     out = Path(args.out)
     student = teacher
     data: list[list[tuple]] = [[] for _ in tracks]
@@ -220,7 +228,9 @@ def main(argv: list[str] | None = None) -> int:
             a = states["attacker"][ok]
             data[tid] += [(x[ok], y[ok], a), (x[ok][:, ::-1], y[ok][:, ::-1], 1 - a)]
         stacked = [[np.concatenate([d[i] for d in track_data]) for track_data in data] for i in range(3)]
-        fit_student(student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes, args.seed, config)
+        fresh = r == 0 and args.student_config is not None
+        fit_student(None if fresh else student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes,
+                    args.seed, config)
         student = folder / "checkpoint.pt"
     print(f"{args.rounds} rounds in {time.perf_counter() - started:.0f} s; the student: {student}")
     if args.eval_starts > 0:

@@ -2,7 +2,8 @@
 
 ``H^i = [p^-i, v^-i, tau^i_{1..n}, p^i, v^i, a^i, v_theta^i, is_attacker]``, in this order:
 
-* the opponent's position (3) and velocity (3),
+* the opponent's position (3) and velocity (3), optionally its acceleration (3, ``opponent_acceleration``; not
+  in the paper: the guard predicts the opponent at constant acceleration, a network without it cannot),
 * ``n`` centre-line points 0.75 m apart ahead of the ego's progress (3 n; the paper: n = 3),
 * the ego's position relative to its own centre-line point (3) — the contouring and lag offsets,
 * optionally the ego's position in the arena (3, world frame, the paper's ``p^i``; see below),
@@ -61,6 +62,7 @@ class ObservationSpec:
     lookahead_points: int = 3       # centre-line points ahead (paper: 3)
     spacing_m: float = 0.75         # between them (paper: 0.75 m)
     world_position: bool = False    # also the ego's arena position (paper's p^i)
+    opponent_acceleration: bool = False  # also the opponent's acceleration (not in the paper's H^i)
 
     def __post_init__(self):
         if self.lookahead_points < 1 or self.spacing_m <= 0:
@@ -68,7 +70,7 @@ class ObservationSpec:
 
     @property
     def size(self) -> int:
-        return 6 + 3 * self.lookahead_points + 3 + 3 * self.world_position + 8
+        return 6 + 3 * self.opponent_acceleration + 3 * self.lookahead_points + 3 + 3 * self.world_position + 8
 
 
 PAPER = ObservationSpec()
@@ -99,10 +101,14 @@ def encode(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: np.n
     opp = np.atleast_2d(opp)
     out[:, 0:3] = to_ego(opp[:, 0:3] - p) * _SCALE_POS
     out[:, 3:6] = to_ego(opp[:, 3:6]) * _SCALE_VEL
+    col = 6
+    if spec.opponent_acceleration:
+        out[:, 6:9] = to_ego(opp[:, 6:9]) * _SCALE_ACC
+        col = 9
     points = rows[:, :, 1:4] - p[:, None, :]                           # own centre-line point, then n ahead
     local = np.einsum("bij,bkj->bki", rot, points) * _SCALE_POS
-    out[:, 6:6 + 3 * n] = local[:, 1:].reshape(b, 3 * n)
-    col = 6 + 3 * n
+    out[:, col:col + 3 * n] = local[:, 1:].reshape(b, 3 * n)
+    col += 3 * n
     out[:, col:col + 3] = -local[:, 0]
     col += 3
     if spec.world_position:
@@ -143,9 +149,13 @@ def encode_one(track: Track, ego: np.ndarray, opp: np.ndarray | None, attacker: 
     out = np.empty(spec.size)
     out[0:3] = rot @ (opp_p - p) * _SCALE_POS
     out[3:6] = rot @ opp_v * _SCALE_VEL
+    col = 6
+    if spec.opponent_acceleration:
+        out[6:9] = 0.0 if opp is None else rot @ opp[6:9] * _SCALE_ACC
+        col = 9
     local = (rows[:, 1:4] - p) @ rot.T * _SCALE_POS                 # own centre-line point, then n ahead
-    out[6:6 + 3 * n] = local[1:].ravel()
-    col = 6 + 3 * n
+    out[col:col + 3 * n] = local[1:].ravel()
+    col += 3 * n
     out[col:col + 3] = -local[0]
     col += 3
     if spec.world_position:

@@ -70,7 +70,7 @@ def load_networks(path: Path, horizon: int) -> tuple[list[PolicyNet], dict]:
     net_cfg = data["network"]
     obs = net_cfg.get("observation") or {}
     spec = ObservationSpec(int(obs.get("lookahead_points", 3)), float(obs.get("spacing_m", 0.75)),
-                           bool(obs.get("world_position", False)))
+                           bool(obs.get("world_position", False)), bool(obs.get("opponent_acceleration", False)))
     shape = NetworkShape(tuple(net_cfg["hidden"]), float(net_cfg["output_gain"]), spec, int(net_cfg.get("basis", 0)))
     if int(data["horizon"]) != horizon:
         raise ValueError(f"{path}: trained for a horizon of {data['horizon']} stages, the planner has {horizon}")

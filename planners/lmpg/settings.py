@@ -18,13 +18,14 @@ class ObservationSettings:
     lookahead_points: int      # centre-line points ahead (paper: 3)
     spacing_m: float           # between them (paper: 0.75 m)
     world_position: bool       # also the ego's arena position
+    opponent_acceleration: bool = False  # also the opponent's acceleration (not in the paper's H^i)
 
     def __post_init__(self):
         require(1 <= self.lookahead_points <= 32, "lookahead_points", "must be in [1, 32]")
         require(self.spacing_m > 0, "spacing_m", "must be positive")
 
     def spec(self) -> ObservationSpec:
-        return ObservationSpec(self.lookahead_points, self.spacing_m, self.world_position)
+        return ObservationSpec(self.lookahead_points, self.spacing_m, self.world_position, self.opponent_acceleration)
 
 
 @dataclass(frozen=True)
