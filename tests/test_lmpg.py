@@ -1059,3 +1059,33 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
             att = bool(states["attacker"][b] == ego)
             after += float(np.sum((student.strategy(0, x[b, ego], x[b, 1 - ego], att) - y[b, ego]) ** 2))
     assert after < 0.5 * before, (before, after)
+
+
+def test_a_network_observing_the_opponents_acceleration_is_trained_saved_and_flown_with_it(tmp_path):
+    """``network.observation.opponent_acceleration``: a checkpoint of such settings keeps the option, and the planner
+    it loads into plans differently when only the opponent's acceleration changes (the shipped model does not see
+    it, so its plan stays the same)."""
+    import yaml
+
+    from configs import CONFIG_DIR
+    from groundstation.train import Trainer, TrainSetup
+    from planners.lmpg.planner import LMPGPlanner, load_networks, model_path
+
+    settings = yaml.safe_load((CONFIG_DIR / "lmpg.yaml").read_text())
+    settings["network"]["observation"]["opponent_acceleration"] = True
+    path = tmp_path / "lmpg_acc.yaml"
+    path.write_text(yaml.safe_dump(settings))
+    trainer = Trainer(TrainSetup(("lemniscate",), "high", 0, str(tmp_path), epochs=0, eval_every=0, quiet=True,
+                                 config=str(path)))
+    trainer._save(tmp_path / "checkpoint.pt")
+    nets, _ = load_networks(tmp_path / "checkpoint.pt", trainer.game.model.horizon)
+    assert nets[0].observation.opponent_acceleration
+    assert nets[0].observation.size == ObservationSpec(8, 0.75, True).size + 3
+    track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    ego, opp = _random_states(np.random.default_rng(2), track)
+    pushed = opp.copy()
+    pushed[6:9] += np.array([3.0, -2.0, 1.0])
+    sees = LMPGPlanner(track, rules, config, tmp_path / "checkpoint.pt", guard=False, timed=False)
+    blind = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False, timed=False)
+    assert not np.allclose(sees.reference(0, ego, opp, True), sees.reference(0, ego, pushed, True))
+    np.testing.assert_array_equal(blind.reference(0, ego, opp, True), blind.reference(0, ego, pushed, True))
