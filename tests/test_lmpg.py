@@ -1048,6 +1048,16 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
             defenders = guarded._defenders(obs, other, guarded.predict(other, x[b, ego], not att))
             assert guarded._unsafe(obs, model.rollout(x[b, ego], y[b, ego]), defenders) == "", (b, ego)
             before += float(np.sum((bare.strategy(0, x[b, ego], other, att) - y[b, ego]) ** 2))
+    # labels as flown: the default guard's plan, its policy's where it accepts it
+    x2, y2, ok2 = teacher_labels(teacher, "lemniscate", states, workers=1, margin_mps=None)
+    assert ok2.all() and np.array_equal(x2, x)
+    for b in range(n):
+        players = tuple(PlayerState(p[b, i], v[b, i], states["a"][b, i], float(states["progress"][b, i]))
+                        for i in range(2))
+        for ego in range(2):
+            guarded.reset()
+            plan = guarded.plan(Observation(float(states["t"][b]), ego, players, int(states["attacker"][b])))
+            assert np.array_equal(y2[b, ego], plan.inputs)
     # both seats of every state, as the tool fits them
     xx, yy = np.concatenate([x, x[:, ::-1]]), np.concatenate([y, y[:, ::-1]])
     aa = np.concatenate([states["attacker"], 1 - states["attacker"]])

@@ -10,7 +10,8 @@ network is fitted to that SQP's answers on the states races visit, in rounds of 
    at each 50 ms planning step;
 2. label each state from both seats with the teacher's guard repairing every plan (``lmpg_guard.margin_mps``
    5 m/s: every plan is "over" R6 less the margin, so the SQP answers every state; ``timed=False``, no wall-clock
-   budget, so the labels do not depend on the machine's load);
+   budget, so the labels do not depend on the machine's load; ``--labels as_flown``: the teacher's guard as
+   configured, so its policy's plan wherever the guard accepts it);
 3. fit both networks of the student (starting from the previous round's) on all labels so far, each state from
    both seats (the planner flies network 0 from either), by the warm start's least squares in the inputs
    (``groundstation.warm_start.fit``).
@@ -87,7 +88,7 @@ def race_states(model: str, checkpoint: Path, opponent: str, tracks: list[str], 
 
 
 def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    teacher, track_name, chunk = job
+    teacher, track_name, chunk, margin = job
     import torch
 
     from planners.lmpg.planner import LMPGPlanner
@@ -98,7 +99,8 @@ def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     torch.set_num_threads(1)
     track, rules, config = load_track(track_name), load_rules("high"), load_planner_config()
-    config = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=REPAIR_EVERY_STEP_MPS))
+    if margin is not None:
+        config = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=margin))
     planner = LMPGPlanner(track, rules, config, Path(teacher), "lmpg_teacher", timed=False)
     n, k = len(chunk["t"]), planner.model.horizon
     x, y, ok = np.zeros((n, 2, 11)), np.zeros((n, 2, k, 4)), np.ones(n, dtype=bool)
@@ -110,18 +112,21 @@ def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             plan = planner.plan(Observation(float(chunk["t"][b]), ego, players, int(chunk["attacker"][b])))
             x[b, ego] = planner._state(players[ego])[0]
             y[b, ego] = plan.inputs
-            # a state the SQP did not solve is left out, never a policy plan in its place
-            ok[b] &= plan.status is PlanStatus.OK and (plan.extras or {}).get("repair") == "sqp"
+            # every-step labels: a state the SQP did not solve is left out, never a policy plan in its place
+            ok[b] &= plan.status is PlanStatus.OK and (margin is None or (plan.extras or {}).get("repair") == "sqp")
         ok[b] &= bool(np.isfinite(y[b]).all())
     return x, y, ok
 
 
-def teacher_labels(teacher: Path, track: str, states: dict[str, np.ndarray], workers: int,
-                   chunk: int = 128) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The teacher's repair of every state from both seats: planner-model states ``x`` (N, 2, 11), inputs ``y``
-    (N, 2, K, 4) (seat ``i``'s plan when player ``i`` is the ego) and which states both seats solved (N,)."""
+def teacher_labels(teacher: Path, track: str, states: dict[str, np.ndarray], workers: int, chunk: int = 128,
+                   margin_mps: float | None = REPAIR_EVERY_STEP_MPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The teacher's plan of every state from both seats: planner-model states ``x`` (N, 2, 11), inputs ``y``
+    (N, 2, K, 4) (seat ``i``'s plan when player ``i`` is the ego) and which states both seats solved (N,). With
+    ``margin_mps`` the guard's margin (default: every plan repaired by the SQP); None: the configured guard, so the
+    plan the teacher flies (its policy's where the guard accepts it)."""
     n = len(states["t"])
-    jobs = [(teacher, track, {key: v[a:a + chunk] for key, v in states.items()}) for a in range(0, n, chunk)]
+    jobs = [(teacher, track, {key: v[a:a + chunk] for key, v in states.items()}, margin_mps)
+            for a in range(0, n, chunk)]
     if workers <= 1:
         parts = [_label_chunk(j) for j in jobs]
     else:
@@ -185,6 +190,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="LMPG settings YAML of a fresh student network (e.g. another observation); default: "
                              "the student starts from the teacher's networks")
     parser.add_argument("--opponent", default=None, help="default: mpc_cvel (lmpg), mpc_sopt (lmpg_gen)")
+    parser.add_argument("--labels", choices=("sqp", "as_flown"), default="sqp",
+                        help="sqp: the guard's SQP repairs every state (default); as_flown: the teacher's plans as "
+                             "it races them (its policy's where the guard accepts them)")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=10,
                         help="starts per round and track (each raced twice, roles swapped)")
@@ -220,7 +228,8 @@ def main(argv: list[str] | None = None) -> int:
         for tid, (track, states) in enumerate(zip(tracks, per_track, strict=True)):
             _save(folder / f"states_{track}.npz", **states)
             t0 = time.perf_counter()
-            x, y, ok = teacher_labels(teacher, track, states, args.workers)
+            x, y, ok = teacher_labels(teacher, track, states, args.workers,
+                                      margin_mps=REPAIR_EVERY_STEP_MPS if args.labels == "sqp" else None)
             _save(folder / f"labels_{track}.npz", x=x, y=y, ok=ok, attacker=states["attacker"])
             print(f"  {track}: the teacher labelled {ok.sum()} of {len(ok)} states in {time.perf_counter() - t0:.0f} s")
             # the planner flies network 0 from either seat (network 1 is its opponent prediction): both networks
