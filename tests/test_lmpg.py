@@ -3,6 +3,8 @@ encoding's invariances; the batched cost against the planners' cost; a short tra
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import torch
@@ -115,6 +117,11 @@ def _transformed_track(base, rot, shift):
         "name": "moved", "waypoints": [list(rot @ np.array(w) + shift) for w in spec.waypoints],
         "gates": [{"s": g.s, "width": g.width, "height": g.height} for g in spec.gates],
         "track_limit": spec.track_limit, "start": {"s": spec.start.s}})
+
+
+#: the lemniscate model shipped until 2026-12-22 (583ad2c), before the distilled one: its networks plan past R6 from
+#: race states and predict the defender past it, which the tests of the guard's repairs and prediction need
+GUARD_FIXTURE = Path(__file__).parent / "data" / "lmpg_lemniscate_583ad2c.pt"
 
 
 def _random_states(rng, track):
@@ -803,22 +810,23 @@ def test_a_prediction_slowed_to_a_speed_limit_keeps_its_path():
 
 
 def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
-    """The shipped lemniscate model's opponent network predicts a defender accelerating past R6's 2 m/s from a
-    HIL race's start (attacker 0.8 m behind, both accelerating): the attacker that believed it rammed the real
-    defender in 4 of 5 HIL races. With ``lmpg_guard.prediction: network`` and ``predict_within_r6`` the guarded
-    planner's prediction stays within the limit on every knot interval; the network's own (the guard off) does
-    not. The default prediction is the defender's measured acceleration kept up to the speed the MPCs plan."""
+    """The lemniscate model shipped until 2026-12-22 (``GUARD_FIXTURE``): its opponent network predicts a defender
+    accelerating past R6's 2 m/s from a HIL race's start (attacker 0.8 m behind, both accelerating): the attacker
+    that believed it rammed the real defender in 4 of 5 HIL races. With ``lmpg_guard.prediction: network`` and
+    ``predict_within_r6`` the guarded planner's prediction stays within the limit on every knot interval; the
+    network's own (the guard off) does not. The default prediction is the defender's measured acceleration kept up
+    to the speed the MPCs plan."""
     from dataclasses import replace
 
-    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.lmpg.planner import LMPGPlanner
     from planners.mpc import constant_acceleration_prediction
     from planners.plan import Observation, PlayerState
 
     track, rules, default = load_track("lemniscate"), load_rules("high"), load_planner_config()
     assert default.lmpg_guard.predict_within_r6 and default.lmpg_guard.prediction == "constant_acceleration"
     config = replace(default, lmpg_guard=replace(default.lmpg_guard, prediction="network"))
-    guarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"))
-    unguarded = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False)
+    guarded = LMPGPlanner(track, rules, config, GUARD_FIXTURE)
+    unguarded = LMPGPlanner(track, rules, config, GUARD_FIXTURE, guard=False)
     # the drones 0.52 s into `make race` (seed 2), as the referee recorded them; 1.1 s later the attacker hit R3
     players = (PlayerState(np.array([-0.973, -1.06, 1.453]), np.array([-1.495, -0.757, -0.034]),
                            np.array([-4.036, -0.922, 0.242]), -1.171),
@@ -834,8 +842,8 @@ def test_the_guarded_planner_predicts_the_defender_within_its_speed_limit():
     assert fastest(unguarded.plan(obs).opponent) > limit + 0.5
     assert fastest(guarded.plan(obs).opponent) <= limit + 1e-9
     off = replace(config, lmpg_guard=replace(config.lmpg_guard, predict_within_r6=False))
-    assert fastest(LMPGPlanner(track, rules, off, model_path("lmpg_lemniscate")).plan(obs).opponent) > limit + 0.5
-    planner = LMPGPlanner(track, rules, default, model_path("lmpg_lemniscate"))
+    assert fastest(LMPGPlanner(track, rules, off, GUARD_FIXTURE).plan(obs).opponent) > limit + 0.5
+    planner = LMPGPlanner(track, rules, default, GUARD_FIXTURE)
     kinematic = planner.plan(obs).opponent
     opp, _ = planner._state(players[1])
     planned = limit - default.margins.speed_mps                    # as the MPCs plan a defender: 1.75 m/s
@@ -847,11 +855,11 @@ def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
     """A defender's plan over R6 is repaired by the SQP to the speed the MPCs plan (``margins.speed_mps`` under
     the limit: 1.75 m/s at high speed), not to the policy's training margin (0.5 for the shipped models: 1.5 m/s)
     unless ``lmpg_guard.repair_at_trained_speed`` says so. The state: `lmpg` (player 0) 0.8 m ahead of
-    `mpc_cvel` right after overtaking it, still at 2.6 m/s, in a fast-world race on the lemniscate; its network
-    plans 2.84 m/s."""
+    `mpc_cvel` right after overtaking it, still at 2.6 m/s, in a fast-world race on the lemniscate; the network of
+    ``GUARD_FIXTURE`` plans 2.84 m/s."""
     from dataclasses import replace
 
-    from planners.lmpg.planner import LMPGPlanner, model_path
+    from planners.lmpg.planner import LMPGPlanner
     from planners.plan import Observation, PlayerState
 
     track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
@@ -861,15 +869,15 @@ def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
                PlayerState(np.array([1.33, -1.213, 1.5]), np.array([1.585, -0.773, 0.001]),
                            np.array([0.844, 1.755, -0.002]), 9.136))
     obs = Observation(5.3, 0, players, 1)
-    bare = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), guard=False, timed=False)
+    bare = LMPGPlanner(track, rules, config, GUARD_FIXTURE, guard=False, timed=False)
     assert np.max(np.linalg.norm(bare.plan(obs).states[1:6, 3:6], axis=1)) > rules.max_speed(False) + 0.5
-    trained = LMPGPlanner(track, rules, config, model_path("lmpg_lemniscate"), timed=False).meta
+    trained = LMPGPlanner(track, rules, config, GUARD_FIXTURE, timed=False).meta
     trained_margin = trained["planner_config"]["margins"]["speed_mps"]
     assert trained_margin > config.margins.speed_mps + 0.2
     for flag, expected in ((False, config.planned_speed(rules, False)),
                            (True, rules.max_speed(False) - trained_margin)):
         cfg = replace(config, lmpg_guard=replace(config.lmpg_guard, repair_at_trained_speed=flag))
-        plan = LMPGPlanner(track, rules, cfg, model_path("lmpg_lemniscate"), timed=False).plan(obs)
+        plan = LMPGPlanner(track, rules, cfg, GUARD_FIXTURE, timed=False).plan(obs)
         assert plan.extras["guarded"] and plan.extras["repair"] == "sqp"
         cruise = np.linalg.norm(plan.states[10:, 3:6], axis=1)     # from 1 s on, slowed from the overtake
         assert np.all(np.abs(cruise - expected) < 0.1), (flag, cruise, expected)
