@@ -1039,20 +1039,24 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
     bare = LMPGPlanner(track, rules, config, teacher, guard=False, timed=False)
     guarded = LMPGPlanner(track, rules, config, teacher, timed=False)
     model = config.point_mass()
-    before = after = 0.0
-    for b in range(n):
+
+    def observation(b, ego):
         players = tuple(PlayerState(p[b, i], v[b, i], states["a"][b, i], float(states["progress"][b, i]))
                         for i in range(2))
+        return Observation(float(states["t"][b]), ego, players, int(states["attacker"][b]))
+
+    before = after = 0.0
+    for b in range(n):
         for ego in range(2):
             direct.reset()
-            plan = direct.plan(Observation(float(states["t"][b]), ego, players, int(states["attacker"][b])))
+            obs = observation(b, ego)
+            plan = direct.plan(obs)
             assert plan.extras["repair"] == "sqp"
             assert np.array_equal(y[b, ego], plan.inputs)
-            assert np.allclose(x[b, ego], direct._state(players[ego])[0])
+            assert np.allclose(x[b, ego], direct._state(obs.players[ego])[0])
             other = x[b, 1 - ego]
             att = bool(states["attacker"][b] == ego)
             # a plan the default guard would fly as it is (R6 less its margin, R3 from the predicted defender)
-            obs = Observation(float(states["t"][b]), ego, players, int(states["attacker"][b]))
             defenders = guarded._defenders(obs, other, guarded.predict(other, x[b, ego], not att))
             assert guarded._unsafe(obs, model.rollout(x[b, ego], y[b, ego]), defenders) == "", (b, ego)
             before += float(np.sum((bare.strategy(0, x[b, ego], other, att) - y[b, ego]) ** 2))
@@ -1060,12 +1064,9 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
     x2, y2, ok2 = teacher_labels(teacher, "lemniscate", states, workers=1, margin_mps=None)
     assert ok2.all() and np.array_equal(x2, x)
     for b in range(n):
-        players = tuple(PlayerState(p[b, i], v[b, i], states["a"][b, i], float(states["progress"][b, i]))
-                        for i in range(2))
         for ego in range(2):
             guarded.reset()
-            plan = guarded.plan(Observation(float(states["t"][b]), ego, players, int(states["attacker"][b])))
-            assert np.array_equal(y2[b, ego], plan.inputs)
+            assert np.array_equal(y2[b, ego], guarded.plan(observation(b, ego)).inputs)
     # both seats of every state, as the tool fits them
     xx, yy = np.concatenate([x, x[:, ::-1]]), np.concatenate([y, y[:, ::-1]])
     aa = np.concatenate([states["attacker"], 1 - states["attacker"]])
