@@ -43,7 +43,8 @@ from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from groundstation.outputs import atomic_path  # noqa: E402
+from groundstation.processes import die_with_parent  # noqa: E402
+from groundstation.warm_start import save_labels  # noqa: E402
 
 #: the guard's margin (m/s) under R6 at which every plan counts as too fast: the teacher's SQP answers each state
 REPAIR_EVERY_STEP_MPS = 5.0
@@ -78,7 +79,7 @@ def race_states(model: str, checkpoint: Path, opponent: str, tracks: list[str], 
     if workers <= 1:
         results = [_race_states(j) for j in jobs]
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             results = list(pool.map(_race_states, jobs))
     for _, line in results:
         log(f"  race {line}")
@@ -130,7 +131,7 @@ def teacher_labels(teacher: Path, track: str, states: dict[str, np.ndarray], wor
     if workers <= 1:
         parts = [_label_chunk(j) for j in jobs]
     else:
-        with ProcessPoolExecutor(workers) as pool:
+        with ProcessPoolExecutor(workers, initializer=die_with_parent, initargs=(os.getpid(),)) as pool:
             parts = list(pool.map(_label_chunk, jobs))
     return tuple(np.concatenate([p[i] for p in parts]) for i in range(3))
 
@@ -167,11 +168,6 @@ def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: l
     log(f"  fit {sum(len(a) for a in x)} states, {passes} passes: |du/limit|^2 {history[0]:.3f} -> {history[-1]:.3f}")
     trainer._save(out / "checkpoint.pt")
     return history
-
-
-def _save(path: Path, **arrays) -> None:
-    with atomic_path(path) as tmp, open(tmp, "wb") as fh:
-        np.savez(fh, **arrays)
 
 
 _PAPER_TRACKS = ["lemniscate", "lissajous", "lemniscate3d", "trefoil"]
@@ -226,11 +222,11 @@ def main(argv: list[str] | None = None) -> int:
         seeds = range(args.seed + r * args.seeds, args.seed + (r + 1) * args.seeds)
         per_track = race_states(args.model, student, opponent, tracks, seeds, args.laps, args.workers)
         for tid, (track, states) in enumerate(zip(tracks, per_track, strict=True)):
-            _save(folder / f"states_{track}.npz", **states)
+            save_labels(folder / f"states_{track}.npz", states)
             t0 = time.perf_counter()
             x, y, ok = teacher_labels(teacher, track, states, args.workers,
                                       margin_mps=REPAIR_EVERY_STEP_MPS if args.labels == "sqp" else None)
-            _save(folder / f"labels_{track}.npz", x=x, y=y, ok=ok, attacker=states["attacker"])
+            save_labels(folder / f"labels_{track}.npz", {"x": x, "y": y, "ok": ok, "attacker": states["attacker"]})
             print(f"  {track}: the teacher labelled {ok.sum()} of {len(ok)} states in {time.perf_counter() - t0:.0f} s")
             # the planner flies network 0 from either seat (network 1 is its opponent prediction): both networks
             # learn every label, the state seen from each seat
