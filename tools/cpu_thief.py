@@ -4,7 +4,9 @@ A HIL race runs its emulator and onboards at real-time priority, so ordinary loa
 of a virtual machine can (its CPU quota stops all of the guest's cores together, for tens of milliseconds in each
 period). This machine did that on 2026-12-22 (the emulator's ticks late by up to 50 ms, 26 clock slips, drones
 landed on stale estimates in a CI run). ``CpuThief`` reproduces it: one process per core, pinned to it, at
-SCHED_FIFO above every process of the stack, busy ``fraction`` of each ``period_s`` and asleep the rest. Needs the
+SCHED_FIFO above every process of the stack, busy ``fraction`` of each ``period_s`` and asleep the rest. The bursts
+of all cores start on one grid of CLOCK_MONOTONIC (multiples of ``period_s``), so they coincide as a host's quota
+stops do: out of phase, a normal process would just migrate to whichever core is free and lose nothing. Needs the
 privilege to set real-time priorities (root or CAP_SYS_NICE); without it, it refuses (at normal priority it would
 take nothing from the real-time processes and the figures would lie).
 
@@ -15,7 +17,9 @@ take nothing from the real-time processes and the figures would lie).
 from __future__ import annotations
 
 import argparse
+import math
 import os
+import select
 import signal
 import subprocess
 import sys
@@ -23,6 +27,8 @@ import time
 
 PRIORITY = 50            # above the stack's real-time threads (emulator 9, onboard loops 10, Zenoh 11)
 _MAX_SECONDS = 3600.0    # every thief ends by itself after this, whatever happens to its parent
+_READY = "ready"         # a thief's one line on stdout once it runs pinned at real-time priority
+_START_TIMEOUT_S = 10.0  # a cold interpreter on a loaded machine starts in well under this
 
 
 class CpuThief:
@@ -44,13 +50,15 @@ class CpuThief:
             self.procs.append(subprocess.Popen(
                 [sys.executable, "-m", "tools.cpu_thief", "--fraction", str(self.fraction), "--period",
                  str(self.period_s), "--seconds", str(self.seconds), "--cpu", str(cpu), "--parent", str(os.getpid())],
-                stderr=subprocess.PIPE, text=True))
-        time.sleep(0.5)
-        failed = [p for p in self.procs if p.poll() is not None]
-        if failed:
-            message = failed[0].stderr.read().strip()
-            self.__exit__(None, None, None)
-            raise RuntimeError(f"cpu thief: {message or 'a thief process exited'}")
+                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True))
+        deadline = time.monotonic() + _START_TIMEOUT_S
+        for p in self.procs:       # each says when it steals; until then the caller would measure an unrobbed machine
+            ready, _, _ = select.select([p.stdout], [], [], max(0.0, deadline - time.monotonic()))
+            line = p.stdout.readline().strip() if ready else ""
+            if line != _READY:
+                message = p.stderr.read().strip() if ready else ""     # it ended: its stderr is complete
+                self.__exit__(None, None, None)
+                raise RuntimeError(f"cpu thief: {message or f'a thief process did not start in {_START_TIMEOUT_S} s'}")
         return self
 
     def __exit__(self, *exc) -> None:
@@ -59,8 +67,9 @@ class CpuThief:
                 p.send_signal(signal.SIGKILL)
         for p in self.procs:
             p.wait()
-            if p.stderr is not None:
-                p.stderr.close()
+            for stream in (p.stdout, p.stderr):
+                if stream is not None:
+                    stream.close()
         self.procs.clear()
 
 
@@ -75,19 +84,24 @@ def _steal(fraction: float, period_s: float, seconds: float, cpu: int, parent: i
     except PermissionError as exc:
         print(f"real-time priority {PRIORITY} refused ({exc}): run as root or with CAP_SYS_NICE", file=sys.stderr)
         return 2
+    print(_READY, flush=True)
     busy = fraction * period_s
     end = time.monotonic() + seconds
-    start = time.monotonic()
-    while start < end:
-        while time.monotonic() - start < busy:
-            pass
-        start += period_s
+    while True:
+        start = _next_grid_point(period_s)     # the same instants on every core: see the module docstring
+        if start >= end:
+            return 0
         pause = start - time.monotonic()
         if pause > 0:
             time.sleep(pause)
-        else:                   # fell behind (the host itself stopped us): no burst to make up
-            start = time.monotonic()
-    return 0
+        while time.monotonic() - start < busy:
+            pass
+
+
+def _next_grid_point(period_s: float) -> float:
+    """The first multiple of ``period_s`` s of CLOCK_MONOTONIC after now (after a late wake-up too: a burst the
+    host itself stopped is not made up)."""
+    return math.floor(time.monotonic() / period_s + 1.0) * period_s
 
 
 def main(argv: list[str] | None = None) -> int:
