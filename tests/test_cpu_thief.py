@@ -28,7 +28,9 @@ def test_the_thief_takes_its_share_of_every_core_and_its_processes_end_with_it()
         assert len(pids) == len(os.sched_getaffinity(0))
         robbed = _cpu_share(1.0)
     print(f"CPU share of a busy process: alone {alone:.2f}, beside a thief of half of every core {robbed:.2f}")
-    assert 0.3 < robbed / alone < 0.75      # a ratio: what the machine's host takes meanwhile scales both
+    # a ratio: what the machine's host takes meanwhile scales both; bursts out of phase across the cores let the
+    # busy process migrate to the free core (0.7-0.85 before they were phase-locked)
+    assert 0.3 < robbed / alone < 0.7      # 0.49-0.51 alone, 0.43-0.61 beside two busy processes
     for pid in pids:                        # stopped by PID and waited for: no such process any more
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)
