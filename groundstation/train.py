@@ -392,9 +392,10 @@ class Trainer:
             "machine": f"{platform.node()} ({platform.processor() or platform.machine()}, {os.cpu_count()} cores)",
         }
 
-    def _save(self, path: Path) -> None:
+    def _save(self, path: Path, extra: dict | None = None) -> None:
+        """The checkpoint, written atomically; ``extra``: more metadata keys (e.g. a distillation's)."""
         buffer = io.BytesIO()
-        torch.save(self.checkpoint_dict(), buffer)
+        torch.save({**self.checkpoint_dict(), **(extra or {})}, buffer)
         with atomic_path(path) as tmp:
             tmp.write_bytes(buffer.getvalue())
 

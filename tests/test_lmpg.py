@@ -769,6 +769,28 @@ def test_a_model_card_names_the_trainings_own_evaluation():
     assert "training's evaluation" not in card("lmpg_test", data, "", [])
 
 
+def test_a_distilled_models_card_shows_its_distillation_not_empty_training_rows():
+    """tools/ship_model: a checkpoint of ``tools/lmpg_distill`` (its "distillation" metadata, no Alg. 1 history) gets
+    its teacher, labels and fit on the card, no epochs or validation costs it never had, and its evaluation rows
+    show the ``lmpg@PATH`` player by the given name."""
+    from tools.ship_model import card
+
+    data = {"network": {"hidden": [8]}, "tracks": ["lissajous"], "speed": "high", "setup": {"seed": 100},
+            "epoch": 0, "steps": 0, "wall_time_s": 0.0, "machine": "m", "history": [],
+            "distillation": {"teacher": "t.pt", "labels": "as_flown", "opponent": "mpc_cvel", "rounds": 5,
+                             "seeds": [100, 149], "wall_time_s": 840.0, "passes": 20, "states": 1234,
+                             "fit_loss": [0.5, 0.25]}}
+    row = {"a": "lmpg@/tmp/x/checkpoint.pt", "b": "mpc_cvel", "n": 40, "wins": 30, "win_rate": 0.75,
+           "ci95": [0.6, 0.86], "p_value_vs_50pct": 0.002}
+    text = card("lmpg_lissajous", data, "python -m tools.lmpg_distill", [("eval", [row])], planner_name="lmpg")
+    assert "labels as_flown, 5 rounds against mpc_cvel" in text
+    assert "| fit | 1234 labelled states, 20 passes, |du/limit|^2 0.500 -> 0.250 |" in text
+    assert "| wall time (races, labels, fits) | 14.0 min |" in text
+    assert "Alg. 1" not in text and "validation" not in text and "nan" not in text
+    assert "| lmpg | mpc_cvel | 40 | 30 |" in text
+    assert "| lmpg@/tmp/x/checkpoint.pt |" in card("lmpg_lissajous", data, "", [("eval", [row])])
+
+
 def test_a_prediction_slowed_to_a_speed_limit_keeps_its_path():
     """``slow_to_speed`` against a closed form: a trajectory accelerating at 2 m/s^2 from rest along a curve is
     retimed so that no knot interval is covered faster than 2 m/s: the same points in the same order (on the
@@ -1070,8 +1092,12 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
     # both seats of every state, as the tool fits them
     xx, yy = np.concatenate([x, x[:, ::-1]]), np.concatenate([y, y[:, ::-1]])
     aa = np.concatenate([states["attacker"], 1 - states["attacker"]])
-    history = fit_student(teacher, ["lemniscate"], [xx], [yy], [aa], tmp_path, passes=30, seed=0, log=lambda _: None)
+    history = fit_student(teacher, ["lemniscate"], [xx], [yy], [aa], tmp_path, passes=30, seed=0, log=lambda _: None,
+                          distillation={"teacher": str(teacher), "labels": "as_flown"})
     assert history[-1] < history[0]
+    meta = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=False)["distillation"]
+    assert meta == {"teacher": str(teacher), "labels": "as_flown", "passes": 30, "states": 2 * n,
+                    "fit_loss": [history[0], history[-1]]}
     student = LMPGPlanner(track, rules, config, tmp_path / "checkpoint.pt", guard=False, timed=False)
     for b in range(n):
         for ego in range(2):

@@ -150,11 +150,13 @@ def load_student(trainer, checkpoint: Path) -> None:
 
 def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: list[np.ndarray],
                 attacker: list[np.ndarray], out: Path, passes: int, seed: int, config: str | None = None,
-                log=print) -> list[float]:
+                log=print, distillation: dict | None = None) -> list[float]:
     """Both networks of ``start`` (None: fresh networks of ``config``) fitted to the labels of each track
     (``groundstation.warm_start.fit``, inputs only; ``config``: the LMPG settings of the student's network, default
     ``configs/lmpg.yaml``), saved as
-    ``out/checkpoint.pt`` with the training's metadata (its tracks: ``tracks``); the loss per pass."""
+    ``out/checkpoint.pt`` with the training's metadata (its tracks: ``tracks``) and, under "distillation", the
+    ``distillation`` dict (its "started": a ``time.perf_counter()`` reading, becomes "wall_time_s") with the fit's
+    states and losses added: what a model card says of it. Returns the loss per pass."""
     from groundstation.train import Trainer, TrainSetup
     from groundstation.warm_start import fit
 
@@ -166,7 +168,11 @@ def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: l
     history = fit(trainer.game, x, attacker, y, ws, trainer.settings.training.batch_size,
                   np.random.default_rng(seed), None)
     log(f"  fit {sum(len(a) for a in x)} states, {passes} passes: |du/limit|^2 {history[0]:.3f} -> {history[-1]:.3f}")
-    trainer._save(out / "checkpoint.pt")
+    meta = dict(distillation or {})
+    if "started" in meta:             # a time.perf_counter() reading at the distillation's start
+        meta["wall_time_s"] = round(time.perf_counter() - meta.pop("started"), 1)
+    meta.update(passes=passes, fit_loss=[float(history[0]), float(history[-1])], states=int(sum(len(a) for a in x)))
+    trainer._save(out / "checkpoint.pt", {"distillation": meta})
     return history
 
 
@@ -234,8 +240,10 @@ def main(argv: list[str] | None = None) -> int:
             data[tid] += [(x[ok], y[ok], a), (x[ok][:, ::-1], y[ok][:, ::-1], 1 - a)]
         stacked = [[np.concatenate([d[i] for d in track_data]) for track_data in data] for i in range(3)]
         fresh = r == 0 and args.student_config is not None
+        about = {"teacher": str(teacher), "labels": args.labels, "opponent": opponent, "rounds": r + 1,
+                 "seeds": [args.seed, seeds[-1]], "started": started}
         fit_student(None if fresh else student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes,
-                    args.seed, config)
+                    args.seed, config, distillation=about)
         student = folder / "checkpoint.pt"
     print(f"{args.rounds} rounds in {time.perf_counter() - started:.0f} s; the student: {student}")
     if args.eval_starts > 0:

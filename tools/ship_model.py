@@ -22,37 +22,57 @@ from groundstation.tournament import load_results, summary_dict
 from planners.lmpg.planner import MODEL_DIR
 
 KEEP = ("format", "networks", "network", "horizon", "epoch", "steps", "wall_time_s", "setup", "lmpg_settings",
-        "planner_config", "tracks", "speed", "machine", "warm_start")
+        "planner_config", "tracks", "speed", "machine", "warm_start", "distillation")
 
 
-def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[dict]]]) -> str:
+def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[dict]]],
+         planner_name: str | None = None) -> str:
+    """The model card (Markdown). Rows of what the checkpoint did not do are left out: a distilled model (its
+    "distillation" metadata, ``tools/lmpg_distill.py``) shows its teacher, labels and fit instead of Alg. 1's
+    epochs and validation costs. ``planner_name``: the name evaluation rows show for a ``lmpg@PATH`` /
+    ``lmpg_gen@PATH`` player (the checkpoint raced before it was shipped); default: as raced."""
     history = data.get("history") or []
     warm = data.get("warm_start") or {}
     last = history[-1] if history else warm
     setup = data.get("setup", {})
+    distilled = data.get("distillation")
     lines = [f"# Model card: `{name}`", "",
              f"LMPG policy (paper Sec. V): two networks (attacker and defender roles both learned by each), "
              f"hidden layers {data['network']['hidden']}, observation {data['network'].get('observation')}.", "",
              "| | |", "|---|---|",
              f"| trained on | {', '.join(data.get('tracks', []))} ({data.get('speed')} speed) |",
              f"| command | `{command}` |" if command else "| command | (not given) |",
-             f"| seed | {setup.get('seed')} |",
-             "| equilibrium warm start (MPG-labelled states, labelling / fit s) | "
-             + (f"{warm.get('states')} ({warm.get('label_s')} / {warm.get('fit_s')})" if warm else "none") + " |",
-             f"| Alg. 1 epochs / gradient steps | {data.get('epoch')} / {data.get('steps')} |",
-             f"| wall time in rollouts and updates | {data.get('wall_time_s', float('nan')) / 60:.1f} min |",
-             f"| machine | {data.get('machine')} |",
-             f"| final validation J^0 / J^1 | {last.get('val_cost_0', float('nan')):.1f} / "
-             f"{last.get('val_cost_1', float('nan')):.1f} |"]
+             f"| seed | {setup.get('seed')} |"]
+    if distilled:
+        fit = distilled.get("fit_loss") or [float("nan")] * 2
+        lines += [f"| distilled from (DAgger, tools/lmpg_distill.py) | `{distilled.get('teacher')}`, labels "
+                  f"{distilled.get('labels')}, {distilled.get('rounds')} rounds against {distilled.get('opponent')} "
+                  f"(seeds {distilled.get('seeds')}) |",
+                  f"| fit | {distilled.get('states')} labelled states, {distilled.get('passes')} passes, "
+                  f"|du/limit|^2 {fit[0]:.3f} -> {fit[1]:.3f} |",
+                  f"| wall time (races, labels, fits) | {distilled.get('wall_time_s', float('nan')) / 60:.1f} min |"]
+    else:
+        lines += ["| equilibrium warm start (MPG-labelled states, labelling / fit s) | "
+                  + (f"{warm.get('states')} ({warm.get('label_s')} / {warm.get('fit_s')})" if warm else "none") + " |",
+                  f"| Alg. 1 epochs / gradient steps | {data.get('epoch')} / {data.get('steps')} |",
+                  f"| wall time in rollouts and updates | {data.get('wall_time_s', float('nan')) / 60:.1f} min |"]
+    lines.append(f"| machine | {data.get('machine')} |")
+    if "val_cost_0" in last:
+        lines.append(f"| final validation J^0 / J^1 | {last['val_cost_0']:.1f} / "
+                     f"{last.get('val_cost_1', float('nan')):.1f} |")
     if "eval_races" in last:
         lines.append(f"| training's evaluation of the final checkpoint (async, against mpc_cvel) | "
                      f"{last['eval_wins_vs_mpc_cvel']} of {last['eval_races']} races won |")
     lines.append("")
+
+    def shown(player: str) -> str:
+        return planner_name if planner_name and "@" in player else player
+
     for title, rows in evaluations:
         lines += [f"## Evaluation: {title}", "", "| A | B | races | A wins | win rate | 95 % CI | p (vs 50 %) |",
                   "|---|---|---|---|---|---|---|"]
         for r in rows:
-            lines.append(f"| {r['a']} | {r['b']} | {r['n']} | {r['wins']} | {r['win_rate']:.2f} | "
+            lines.append(f"| {shown(r['a'])} | {shown(r['b'])} | {r['n']} | {r['wins']} | {r['win_rate']:.2f} | "
                          f"[{r['ci95'][0]:.2f}, {r['ci95'][1]:.2f}] | {r['p_value_vs_50pct']:.3g} |")
         lines.append("")
     return "\n".join(lines)
@@ -65,6 +85,8 @@ def main(argv=None) -> int:
     parser.add_argument("--command", default="", help="the training command, for the card")
     parser.add_argument("--notes", default="", help="a paragraph for the card (e.g. where cached labels came from)")
     parser.add_argument("--eval", nargs="*", default=[], metavar="DIR", help="tournament folders to summarise")
+    parser.add_argument("--planner-name", default=None,
+                        help="show an evaluation's lmpg@PATH player by this name (e.g. the model's own)")
     args = parser.parse_args(argv)
     data = torch.load(args.checkpoint, map_location="cpu", weights_only=False)
     shipped = {k: data[k] for k in KEEP if k in data}
@@ -82,7 +104,8 @@ def main(argv=None) -> int:
             evaluations.append((f"{folder} ({task['mode']} mode, {task['speed']} speed, tracks "
                                 f"{sorted({r['task']['track'] for r in rows})})", summary_dict(rows)))
     shipped["history"] = data.get("history", [])[-1:]
-    text = card(args.name, {**shipped, "history": data.get("history", [])}, args.command, evaluations)
+    text = card(args.name, {**shipped, "history": data.get("history", [])}, args.command, evaluations,
+                args.planner_name)
     if args.notes:
         text += f"\n## Notes\n\n{args.notes}\n"
     with atomic_path(MODEL_DIR / f"{args.name}.md") as tmp:
