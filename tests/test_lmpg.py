@@ -784,7 +784,7 @@ def test_a_distilled_models_card_shows_its_distillation_not_empty_training_rows(
            "ci95": [0.6, 0.86], "p_value_vs_50pct": 0.002}
     text = card("lmpg_lissajous", data, "python -m tools.lmpg_distill", [("eval", [row])], planner_name="lmpg")
     assert "labels as_flown, 5 rounds against mpc_cvel" in text
-    assert "| fit | 1234 labelled states, 20 passes, |du/limit|^2 0.500 -> 0.250 |" in text
+    assert "| fit | 1234 labelled states, 20 passes, \\|du/limit\\|^2 0.500 -> 0.250 |" in text
     assert "| wall time (races, labels, fits) | 14.0 min |" in text
     assert "Alg. 1" not in text and "validation" not in text and "nan" not in text
     assert "| lmpg | mpc_cvel | 40 | 30 |" in text

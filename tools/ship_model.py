@@ -49,7 +49,7 @@ def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[
                   f"{distilled.get('labels')}, {distilled.get('rounds')} rounds against {distilled.get('opponent')} "
                   f"(seeds {distilled.get('seeds')}) |",
                   f"| fit | {distilled.get('states')} labelled states, {distilled.get('passes')} passes, "
-                  f"|du/limit|^2 {fit[0]:.3f} -> {fit[1]:.3f} |",
+                  f"\\|du/limit\\|^2 {fit[0]:.3f} -> {fit[1]:.3f} |",   # pipes escaped: a table cell
                   f"| wall time (races, labels, fits) | {distilled.get('wall_time_s', float('nan')) / 60:.1f} min |"]
     else:
         lines += ["| equilibrium warm start (MPG-labelled states, labelling / fit s) | "
