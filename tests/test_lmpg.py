@@ -1096,6 +1096,11 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
                           distillation={"teacher": str(teacher), "labels": "as_flown"})
     assert history[-1] < history[0]
     meta = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=False)["distillation"]
+    import hashlib
+
+    from tools.lmpg_distill import describe_checkpoint
+    digest = hashlib.sha256(teacher.read_bytes()).hexdigest()[:12]
+    assert describe_checkpoint(teacher) == f"planners/lmpg/models/lmpg_lemniscate.pt (sha256 {digest})"
     assert meta == {"teacher": str(teacher), "labels": "as_flown", "passes": 30, "states": 2 * n,
                     "fit_loss": [history[0], history[-1]]}
     student = LMPGPlanner(track, rules, config, tmp_path / "checkpoint.pt", guard=False, timed=False)

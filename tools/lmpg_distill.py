@@ -35,6 +35,7 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")
 
 import argparse  # noqa: E402
+import hashlib  # noqa: E402
 import sys  # noqa: E402
 import time  # noqa: E402
 from concurrent.futures import ProcessPoolExecutor  # noqa: E402
@@ -176,6 +177,15 @@ def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: l
     return history
 
 
+def describe_checkpoint(path: Path) -> str:
+    """A checkpoint's name for a model card: its path (relative to the repository when inside it) and the first
+    12 hex digits of its SHA-256, which identify it after the file is replaced (a shipped teacher is)."""
+    path = Path(path).resolve()
+    root = Path(__file__).resolve().parents[1]
+    name = str(path.relative_to(root)) if path.is_relative_to(root) else str(path)
+    return f"{name} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]})"
+
+
 _PAPER_TRACKS = ["lemniscate", "lissajous", "lemniscate3d", "trefoil"]
 _TRAIN_TRACKS = ["train_hill", "train_oval", "train_peanut", "train_slalom"]
 
@@ -240,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
             data[tid] += [(x[ok], y[ok], a), (x[ok][:, ::-1], y[ok][:, ::-1], 1 - a)]
         stacked = [[np.concatenate([d[i] for d in track_data]) for track_data in data] for i in range(3)]
         fresh = r == 0 and args.student_config is not None
-        about = {"teacher": str(teacher), "labels": args.labels, "opponent": opponent, "rounds": r + 1,
+        about = {"teacher": describe_checkpoint(teacher), "labels": args.labels, "opponent": opponent, "rounds": r + 1,
                  "seeds": [args.seed, seeds[-1]], "started": started}
         fit_student(None if fresh else student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes,
                     args.seed, config, distillation=about)
