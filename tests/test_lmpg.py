@@ -1089,6 +1089,19 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
         for ego in range(2):
             guarded.reset()
             assert np.array_equal(y2[b, ego], guarded.plan(observation(b, ego)).inputs)
+    # ... with the repairs planned further from the defender: the guarded planner of that margin, and other plans
+    # than the default's where the attacker (player 0, 2.6 m/s) closes on a slow defender (1.0 m/s) 0.6 m ahead
+    wide = LMPGPlanner(track, rules, replace(config, margins=replace(config.margins, collision_m=0.3)), teacher,
+                       timed=False)
+    v[0] = [2.6 * track.tangent(s[0]), 1.0 * track.tangent(s[0] + gap[0])]
+    _, y3, ok3 = teacher_labels(teacher, "lemniscate", states, workers=1, margin_mps=None, collision_margin_m=0.3)
+    _, y4, _ = teacher_labels(teacher, "lemniscate", states, workers=1, margin_mps=None)
+    assert ok3.all() and not np.array_equal(y3[0, 0], y4[0, 0])
+    for b in range(n):
+        for ego in range(2):
+            wide.reset()
+            assert np.array_equal(y3[b, ego], wide.plan(observation(b, ego)).inputs)
+    v[0] = [1.8 * track.tangent(s[0]), 1.6 * track.tangent(s[0] + gap[0])]
     # both seats of every state, as the tool fits them
     xx, yy = np.concatenate([x, x[:, ::-1]]), np.concatenate([y, y[:, ::-1]])
     aa = np.concatenate([states["attacker"], 1 - states["attacker"]])

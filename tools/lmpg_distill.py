@@ -90,7 +90,7 @@ def race_states(model: str, checkpoint: Path, opponent: str, tracks: list[str], 
 
 
 def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    teacher, track_name, chunk, margin = job
+    teacher, track_name, chunk, margin, collision_m = job
     import torch
 
     from planners.lmpg.planner import LMPGPlanner
@@ -103,6 +103,8 @@ def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     track, rules, config = load_track(track_name), load_rules("high"), load_planner_config()
     if margin is not None:
         config = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=margin))
+    if collision_m is not None:
+        config = replace(config, margins=replace(config.margins, collision_m=collision_m))
     planner = LMPGPlanner(track, rules, config, Path(teacher), "lmpg_teacher", timed=False)
     n, k = len(chunk["t"]), planner.model.horizon
     x, y, ok = np.zeros((n, 2, 11)), np.zeros((n, 2, k, 4)), np.ones(n, dtype=bool)
@@ -121,13 +123,15 @@ def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def teacher_labels(teacher: Path, track: str, states: dict[str, np.ndarray], workers: int, chunk: int = 128,
-                   margin_mps: float | None = REPAIR_EVERY_STEP_MPS) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                   margin_mps: float | None = REPAIR_EVERY_STEP_MPS,
+                   collision_margin_m: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The teacher's plan of every state from both seats: planner-model states ``x`` (N, 2, 11), inputs ``y``
     (N, 2, K, 4) (seat ``i``'s plan when player ``i`` is the ego) and which states both seats solved (N,). With
     ``margin_mps`` the guard's margin (default: every plan repaired by the SQP); None: the configured guard, so the
-    plan the teacher flies (its policy's where the guard accepts it)."""
+    plan the teacher flies (its policy's where the guard accepts it). ``collision_margin_m``: the distance beyond
+    R3's radius the teacher's repair plans with (``margins.collision_m``; default: the configured one, 0.15 m)."""
     n = len(states["t"])
-    jobs = [(teacher, track, {key: v[a:a + chunk] for key, v in states.items()}, margin_mps)
+    jobs = [(teacher, track, {key: v[a:a + chunk] for key, v in states.items()}, margin_mps, collision_margin_m)
             for a in range(0, n, chunk)]
     if workers <= 1:
         parts = [_label_chunk(j) for j in jobs]
@@ -205,6 +209,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--labels", choices=("sqp", "as_flown"), default="sqp",
                         help="sqp: the guard's SQP repairs every state (default); as_flown: the teacher's plans as "
                              "it races them (its policy's where the guard accepts them)")
+    parser.add_argument("--label-collision-margin", type=float, default=None, metavar="M",
+                        help="the teacher's repairs plan M m beyond R3's radius (margins.collision_m; default: the "
+                             "configured 0.15), so that the student's fit error stays outside the guard's 0.1")
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--seeds", type=int, default=10,
                         help="starts per round and track (each raced twice, roles swapped)")
@@ -241,7 +248,8 @@ def main(argv: list[str] | None = None) -> int:
             save_labels(folder / f"states_{track}.npz", states)
             t0 = time.perf_counter()
             x, y, ok = teacher_labels(teacher, track, states, args.workers,
-                                      margin_mps=REPAIR_EVERY_STEP_MPS if args.labels == "sqp" else None)
+                                      margin_mps=REPAIR_EVERY_STEP_MPS if args.labels == "sqp" else None,
+                                      collision_margin_m=args.label_collision_margin)
             save_labels(folder / f"labels_{track}.npz", {"x": x, "y": y, "ok": ok, "attacker": states["attacker"]})
             print(f"  {track}: the teacher labelled {ok.sum()} of {len(ok)} states in {time.perf_counter() - t0:.0f} s")
             # the planner flies network 0 from either seat (network 1 is its opponent prediction): both networks
@@ -250,7 +258,8 @@ def main(argv: list[str] | None = None) -> int:
             data[tid] += [(x[ok], y[ok], a), (x[ok][:, ::-1], y[ok][:, ::-1], 1 - a)]
         stacked = [[np.concatenate([d[i] for d in track_data]) for track_data in data] for i in range(3)]
         fresh = r == 0 and args.student_config is not None
-        about = {"teacher": describe_checkpoint(teacher), "labels": args.labels, "opponent": opponent, "rounds": r + 1,
+        about = {"teacher": describe_checkpoint(teacher), "labels": args.labels,
+                 "label_collision_margin_m": args.label_collision_margin, "opponent": opponent, "rounds": r + 1,
                  "seeds": [args.seed, seeds[-1]], "started": started}
         fit_student(None if fresh else student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes,
                     args.seed, config, distillation=about)

@@ -47,7 +47,9 @@ def card(name: str, data: dict, command: str, evaluations: list[tuple[str, list[
         fit = distilled.get("fit_loss") or [float("nan")] * 2
         lines += [f"| distilled from (DAgger, tools/lmpg_distill.py) | `{distilled.get('teacher')}`, labels "
                   f"{distilled.get('labels')}, {distilled.get('rounds')} rounds against {distilled.get('opponent')} "
-                  f"(seeds {distilled.get('seeds')}) |",
+                  f"(seeds {distilled.get('seeds')})"
+                  + (f", its repairs planned {distilled['label_collision_margin_m']} m beyond R3's radius"
+                     if distilled.get("label_collision_margin_m") is not None else "") + " |",
                   f"| fit | {distilled.get('states')} labelled states, {distilled.get('passes')} passes, "
                   f"\\|du/limit\\|^2 {fit[0]:.3f} -> {fit[1]:.3f} |",   # pipes escaped: a table cell
                   f"| wall time (races, labels, fits) | {distilled.get('wall_time_s', float('nan')) / 60:.1f} min |"]
