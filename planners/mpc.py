@@ -17,6 +17,7 @@ failed solve returns the previous plan with status FALLBACK.
 
 from __future__ import annotations
 
+import math
 import time
 
 import numpy as np
@@ -189,28 +190,41 @@ def constant_acceleration_prediction(x: np.ndarray, times: np.ndarray, v_max: fl
     by the distance flown times the state's ``v_theta / |v|`` (1 from rest), so that with zero acceleration and a
     speed within ``v_max`` this is :func:`constant_velocity_prediction`. Unlike that, it follows a drone that
     accelerates from rest, brakes, or curves (the centripetal part of its acceleration) over a short horizon."""
-    v0 = np.asarray(x[VEL], dtype=float)
-    a = np.asarray(x[ACC], dtype=float)
-    speed0 = float(np.linalg.norm(v0))
+    # scalar arithmetic on Python floats: numpy's per-call overhead on 3-vectors was ~0.5 ms of the guard's 0.6
+    vx, vy, vz = (float(c) for c in x[VEL])
+    ax, ay, az = (float(c) for c in x[ACC])
+    px, py, pz = (float(c) for c in x[POS])
+    v0x, v0y, v0z = vx, vy, vz
+    speed0 = math.sqrt(vx * vx + vy * vy + vz * vz)
     ratio = float(x[VTHETA]) / speed0 if speed0 > 1e-6 else 1.0
-    out = np.zeros((len(times) + 1, NX))
-    out[:] = x
-    v, p, s, t_prev, stopped = v0.copy(), np.asarray(x[POS], dtype=float).copy(), 0.0, 0.0, False
-    for k, t in enumerate(times, start=1):
-        dt = float(t) - t_prev
-        t_prev = float(t)
-        v_next = np.zeros(3) if stopped else v + a * dt
-        if not stopped and float(v_next @ v0) < 0.0:
-            v_next, stopped = np.zeros(3), True      # braked through zero within this step
-        n = float(np.linalg.norm(v_next))
+    theta0 = float(x[THETA])
+    rows = []
+    s, t_prev, stopped = 0.0, 0.0, False
+    for t in np.asarray(times, dtype=float).tolist():
+        dt = t - t_prev
+        t_prev = t
+        if stopped:
+            nx = ny = nz = 0.0
+        else:
+            nx, ny, nz = vx + ax * dt, vy + ay * dt, vz + az * dt
+            if nx * v0x + ny * v0y + nz * v0z < 0.0:      # braked through zero within this step
+                nx = ny = nz = 0.0
+                stopped = True
+        n = math.sqrt(nx * nx + ny * ny + nz * nz)
         if n > v_max:
-            v_next *= v_max / n
-        step = 0.5 * (v + v_next) * dt
-        p = p + step
-        s += float(np.linalg.norm(step))
-        out[k, POS], out[k, VEL] = p, v_next
-        out[k, ACC] = (v_next - v) / dt if dt > 0 else 0.0
-        out[k, THETA] = x[THETA] + ratio * s
-        out[k, VTHETA] = ratio * float(np.linalg.norm(v_next))
-        v = v_next
+            f = v_max / n
+            nx, ny, nz, n = nx * f, ny * f, nz * f, v_max
+        sx, sy, sz = 0.5 * (vx + nx) * dt, 0.5 * (vy + ny) * dt, 0.5 * (vz + nz) * dt
+        px, py, pz = px + sx, py + sy, pz + sz
+        s += math.sqrt(sx * sx + sy * sy + sz * sz)
+        if dt > 0:
+            acc = ((nx - vx) / dt, (ny - vy) / dt, (nz - vz) / dt)
+        else:
+            acc = (0.0, 0.0, 0.0)
+        rows.append((px, py, pz, nx, ny, nz, *acc, theta0 + ratio * s, ratio * n))
+        vx, vy, vz = nx, ny, nz
+    out = np.empty((len(rows) + 1, NX))
+    out[0] = x
+    if rows:
+        out[1:] = rows
     return out

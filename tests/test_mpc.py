@@ -212,7 +212,8 @@ def test_the_constant_acceleration_prediction_against_closed_forms():
     """``constant_acceleration_prediction`` on 0.1 s knots against kinematics in closed form: without acceleration
     it is the constant-velocity prediction; from rest at 2 m/s^2 with a 2 m/s limit, x = t^2 until t = 1 s, then
     1 + 2 (t - 1); braking from 2 m/s at 4 m/s^2, it stops after 0.5 s and 0.5 m and hovers there; a drone over
-    the limit is at the limit from the first knot; progress advances by the distance flown times v_theta / |v|."""
+    the limit is at the limit from the first knot, and one accelerating sideways at the limit turns toward its
+    acceleration; progress advances by the distance flown times v_theta / |v|."""
     times = 0.1 * np.arange(1, 21)
     t = np.concatenate(([0.0], times))
     x = np.zeros(NX)
@@ -240,6 +241,16 @@ def test_the_constant_acceleration_prediction_against_closed_forms():
     xs = constant_acceleration_prediction(fast, times, 2.0)
     np.testing.assert_allclose(np.linalg.norm(xs[1:, 3:6], axis=1), 2.0, atol=1e-12)
     np.testing.assert_allclose(xs[1:, 1], 0.235 + 2.0 * (t[1:] - 0.1), atol=1e-12)   # (2.7 + 2) / 2 * 0.1 first
+    # at the limit with a sideways acceleration it curves: each knot's velocity is the one before plus a dt, scaled
+    # back to the limit, and the positions are its trapezoid
+    curving = np.zeros(NX)
+    curving[3], curving[7] = 2.0, 2.0
+    xs = constant_acceleration_prediction(curving, times, 2.0)
+    for k in range(1, len(t)):
+        v = xs[k - 1, 3:6] + np.array([0.0, 0.2, 0.0])
+        np.testing.assert_allclose(xs[k, 3:6], 2.0 * v / np.linalg.norm(v), atol=1e-12)
+    np.testing.assert_allclose(xs[1:, 0:3], xs[:-1, 0:3] + 0.05 * (xs[:-1, 3:6] + xs[1:, 3:6]), atol=1e-12)
+    assert xs[-1, 4] > 1.9                                              # turned nearly onto the acceleration
 
 
 def test_registry_builds_the_mpcs_and_rejects_unknown_names():
