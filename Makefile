@@ -41,7 +41,7 @@ bench: $(VENV)/.bootstrapped
 # the same wins at a seventh of the latency; docs/results.md, "Distilling the guard into the policy").
 EPOCHS ?= 0
 PAPER_TRACKS := lemniscate lissajous lemniscate3d trefoil
-DISTILLED_TRACKS ?= lemniscate lissajous
+DISTILLED_TRACKS ?= lemniscate
 DISTIL_ROUNDS ?= 5
 GEN_TRACKS := train_hill train_oval train_peanut train_slalom
 models: $(VENV)/.bootstrapped
