@@ -791,6 +791,24 @@ def test_a_distilled_models_card_shows_its_distillation_not_empty_training_rows(
     assert "| lmpg@/tmp/x/checkpoint.pt |" in card("lmpg_lissajous", data, "", [("eval", [row])])
 
 
+def test_the_distillations_hil_check_counts_only_the_students_own_violations():
+    """tools/lmpg_distill --hil-seeds: a race lost by the student's own R4 counts, one won by the opponent's R3 (a
+    violation of player 1) or by lead time does not; result.json's fields as ``groundstation race`` writes them."""
+    from tools.lmpg_distill import own_violations
+
+    results = [
+        {"track": "lissajous", "seed": 1, "winner": 1, "reason": "opponent_gate", "duration": 3.0,
+         "violations": [{"player": 0, "rule": "R4", "t": 2.98, "detail": "crossed gate 1's plane outside its frame"}]},
+        {"track": "lissajous", "seed": 2, "winner": 0, "reason": "opponent_collision", "duration": 18.1,
+         "violations": [{"player": 1, "rule": "R3", "t": 18.05, "detail": "attacker 0.35 m from the defender"}]},
+        {"track": "lissajous", "seed": 3, "winner": 1, "reason": "lead_time", "duration": 13.4, "violations": []},
+    ]
+    lines, broken = own_violations(results)
+    assert broken == 1 and len(lines) == 3
+    assert "own violations: R4 at 2.98 s" in lines[0] and lines[1].endswith("none") and lines[2].endswith("none")
+    assert own_violations(results, player=1)[1] == 1
+
+
 def test_a_prediction_slowed_to_a_speed_limit_keeps_its_path():
     """``slow_to_speed`` against a closed form: a trajectory accelerating at 2 m/s^2 from rest along a curve is
     retimed so that no knot interval is covered faster than 2 m/s: the same points in the same order (on the

@@ -23,8 +23,15 @@ fresh networks of the LMPG settings ``F`` in round 0 instead of the teacher's (a
 ``opponent_acceleration``). ``--eval-starts N`` then races
 the last student (``lmpg@CHECKPOINT``) against the opponent, 2 N races a track, and prints the tournament's table.
 
+``--hil-seeds N`` then races it on the emulator too (``groundstation race --world hil``, seeds 1..N on each
+evaluation track, 2 laps, against ``--hil-opponent``, default ``mpc_sopt``: ``make race``'s pairing) and exits
+with 3 if it broke a rule there: the fast world flies a
+plan exactly, the emulated drone lags it, and a student that won its fast-world races has missed gates on the
+emulator (docs/results.md, the lissajous student).
+
     python -m tools.lmpg_distill --out runs/distill --rounds 5 --eval-starts 20
     python -m tools.lmpg_distill --model lmpg_gen --out runs/distill_gen --rounds 3 --seeds 5 --eval-starts 5
+    python -m tools.lmpg_distill --labels as_flown --out runs/distill_flown --rounds 5 --eval-starts 20 --hil-seeds 3
 """
 
 from __future__ import annotations
@@ -190,6 +197,43 @@ def describe_checkpoint(path: Path) -> str:
     return f"{name} (sha256 {hashlib.sha256(path.read_bytes()).hexdigest()[:12]})"
 
 
+def own_violations(results: list[dict], player: int = 0) -> tuple[list[str], int]:
+    """One line per race result (``result.json`` of ``groundstation race``: its winner, reason and violations) and
+    how many races ``player`` lost by breaking a rule itself."""
+    lines, broken = [], 0
+    for r in results:
+        own = [v for v in r.get("violations", []) if v.get("player") == player]
+        broken += bool(own)
+        rules = ", ".join(f"{v.get('rule')} at {v.get('t', float('nan')):.2f} s" for v in own) or "none"
+        lines.append(f"{r.get('track')} seed {r.get('seed')}: winner {r.get('winner')} ({r.get('reason')}) after "
+                     f"{r.get('duration', float('nan')):.1f} s; player {player}'s own violations: {rules}")
+    return lines, broken
+
+
+def hil_check(player: str, opponent: str, tracks: list[str], seeds: int, laps: int, out: Path, log=print) -> int:
+    """Race ``player`` (player 0) against ``opponent`` on the emulator (``groundstation race --world hil``), seeds
+    1..``seeds`` on each track; 0 if it broke no rule in any, 3 if it did (2: a race did not run)."""
+    import json
+
+    from groundstation.cli import main as groundstation
+
+    results = []
+    for track in tracks:
+        for seed in range(1, seeds + 1):
+            folder = out / f"{track}-seed{seed}"
+            rc = groundstation(["race", "--world", "hil", "--players", player, opponent, "--track", track, "--speed",
+                                "high", "--laps", str(laps), "--seed", str(seed), "--out", str(folder)])
+            if rc != 0 or not (folder / "result.json").is_file():
+                log(f"HIL race on {track}, seed {seed}: exit code {rc}, no result")
+                return 2
+            results.append(json.loads((folder / "result.json").read_text()))
+    lines, broken = own_violations(results)
+    for line in lines:
+        log(f"  HIL {line}")
+    log(f"HIL: {player} broke a rule itself in {broken} of {len(results)} races")
+    return 3 if broken else 0
+
+
 _PAPER_TRACKS = ["lemniscate", "lissajous", "lemniscate3d", "trefoil"]
 _TRAIN_TRACKS = ["train_hill", "train_oval", "train_peanut", "train_slalom"]
 
@@ -221,6 +265,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--eval-starts", type=int, default=0,
                         help="then race the last student from this many starts per evaluation track")
+    parser.add_argument("--hil-seeds", type=int, default=0,
+                        help="then race it on the emulator from seeds 1..N per evaluation track; exit 3 if it broke "
+                             "a rule there")
+    parser.add_argument("--hil-opponent", default="mpc_sopt",
+                        help="the emulator races' opponent (default mpc_sopt: against mpc_cvel the lissajous student "
+                             "that missed gate 1 against mpc_sopt in 3 of 4 races flew 2 of 2 clean)")
     parser.add_argument("--eval-tracks", nargs="+", default=None,
                         help="default: the training track (lmpg), the paper's four tracks (lmpg_gen)")
     args = parser.parse_args(argv)
@@ -265,13 +315,18 @@ def main(argv: list[str] | None = None) -> int:
                     args.seed, config, distillation=about)
         student = folder / "checkpoint.pt"
     print(f"{args.rounds} rounds in {time.perf_counter() - started:.0f} s; the student: {student}")
+    eval_tracks = args.eval_tracks or (_PAPER_TRACKS if gen else tracks)
     if args.eval_starts > 0:
         from groundstation.cli import main as groundstation
 
-        eval_tracks = args.eval_tracks or (_PAPER_TRACKS if gen else tracks)
-        return groundstation(["tournament", "--players", f"{args.model}@{student}", opponent, "--tracks",
-                              *eval_tracks, "--mode", "async", "--starts", str(args.eval_starts), "--laps",
-                              str(args.laps), "--workers", str(args.workers), "--out", str(out / "evaluation")])
+        rc = groundstation(["tournament", "--players", f"{args.model}@{student}", opponent, "--tracks",
+                            *eval_tracks, "--mode", "async", "--starts", str(args.eval_starts), "--laps",
+                            str(args.laps), "--workers", str(args.workers), "--out", str(out / "evaluation")])
+        if rc != 0:
+            return rc
+    if args.hil_seeds > 0:
+        return hil_check(f"{args.model}@{student}", args.hil_opponent, eval_tracks, args.hil_seeds, args.laps,
+                         out / "hil")
     return 0
 
 
