@@ -1057,11 +1057,12 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
     """tools/lmpg_distill: each label is the teacher's SQP repair of that seat's plan (what ``lmpg`` with its guard
     repairing every plan flies from that seat), on the seat's own planner-model state, and a plan the default guard
     accepts as it is; and a short fit brings the student's strategy closer to the labels than the teacher's."""
+    import hashlib
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner, model_path
     from planners.plan import Observation, PlayerState
-    from tools.lmpg_distill import REPAIR_EVERY_STEP_MPS, fit_student, teacher_labels
+    from tools.lmpg_distill import REPAIR_EVERY_STEP_MPS, describe_checkpoint, fit_student, teacher_labels
 
     track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
     teacher = model_path("lmpg_lemniscate")
@@ -1127,9 +1128,6 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
                           distillation={"teacher": str(teacher), "labels": "as_flown"})
     assert history[-1] < history[0]
     meta = torch.load(tmp_path / "checkpoint.pt", map_location="cpu", weights_only=False)["distillation"]
-    import hashlib
-
-    from tools.lmpg_distill import describe_checkpoint
     digest = hashlib.sha256(teacher.read_bytes()).hexdigest()[:12]
     assert describe_checkpoint(teacher) == f"planners/lmpg/models/lmpg_lemniscate.pt (sha256 {digest})"
     assert meta == {"teacher": str(teacher), "labels": "as_flown", "passes": 30, "states": 2 * n,

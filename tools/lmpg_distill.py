@@ -162,13 +162,14 @@ def load_student(trainer, checkpoint: Path) -> None:
 
 def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: list[np.ndarray],
                 attacker: list[np.ndarray], out: Path, passes: int, seed: int, config: str | None = None,
-                log=print, distillation: dict | None = None) -> list[float]:
+                log=print, distillation: dict | None = None, started: float | None = None) -> list[float]:
     """Both networks of ``start`` (None: fresh networks of ``config``) fitted to the labels of each track
     (``groundstation.warm_start.fit``, inputs only; ``config``: the LMPG settings of the student's network, default
     ``configs/lmpg.yaml``), saved as
     ``out/checkpoint.pt`` with the training's metadata (its tracks: ``tracks``) and, under "distillation", the
-    ``distillation`` dict (its "started": a ``time.perf_counter()`` reading, becomes "wall_time_s") with the fit's
-    states and losses added: what a model card says of it. Returns the loss per pass."""
+    ``distillation`` dict with the fit's states and losses added (and, given ``started``, the ``time.perf_counter()``
+    reading at the distillation's start, its wall time so far): what a model card says of it. Returns the loss per
+    pass."""
     from groundstation.train import Trainer, TrainSetup
     from groundstation.warm_start import fit
 
@@ -179,11 +180,12 @@ def fit_student(start: Path | None, tracks: list[str], x: list[np.ndarray], y: l
     ws = replace(trainer.settings.training.warm_start, passes=passes)
     history = fit(trainer.game, x, attacker, y, ws, trainer.settings.training.batch_size,
                   np.random.default_rng(seed), None)
-    log(f"  fit {sum(len(a) for a in x)} states, {passes} passes: |du/limit|^2 {history[0]:.3f} -> {history[-1]:.3f}")
-    meta = dict(distillation or {})
-    if "started" in meta:             # a time.perf_counter() reading at the distillation's start
-        meta["wall_time_s"] = round(time.perf_counter() - meta.pop("started"), 1)
-    meta.update(passes=passes, fit_loss=[float(history[0]), float(history[-1])], states=int(sum(len(a) for a in x)))
+    states = int(sum(len(a) for a in x))
+    log(f"  fit {states} states, {passes} passes: |du/limit|^2 {history[0]:.3f} -> {history[-1]:.3f}")
+    meta = {**(distillation or {}), "passes": passes, "fit_loss": [float(history[0]), float(history[-1])],
+            "states": states}
+    if started is not None:
+        meta["wall_time_s"] = round(time.perf_counter() - started, 1)
     trainer._save(out / "checkpoint.pt", {"distillation": meta})
     return history
 
@@ -310,9 +312,9 @@ def main(argv: list[str] | None = None) -> int:
         fresh = r == 0 and args.student_config is not None
         about = {"teacher": describe_checkpoint(teacher), "labels": args.labels,
                  "label_collision_margin_m": args.label_collision_margin, "opponent": opponent, "rounds": r + 1,
-                 "seeds": [args.seed, seeds[-1]], "started": started}
+                 "seeds": [args.seed, seeds[-1]]}
         fit_student(None if fresh else student, tracks, stacked[0], stacked[1], stacked[2], folder, args.passes,
-                    args.seed, config, distillation=about)
+                    args.seed, config, distillation=about, started=started)
         student = folder / "checkpoint.pt"
     print(f"{args.rounds} rounds in {time.perf_counter() - started:.0f} s; the student: {student}")
     eval_tracks = args.eval_tracks or (_PAPER_TRACKS if gen else tracks)
