@@ -17,6 +17,9 @@ race's reproducibility rests on that. (proxsuite's dense solver, used before, is
 tolerance, and gave answers differing in the 10th digit for identical inputs depending on earlier calls and
 memory alignment.) If the active-set iteration does not settle (degenerate, dependent bounds), proxsuite
 solves the QP and its active set is polished by one more exact solve.
+
+The iteration runs in C (``planners.qp_kernel``, the same steps; ~10x faster on the planners' 60-100 variable QPs)
+where a compiler is present, else in numpy (``DenseQP._active_set_numpy``, the reference the tests compare it to).
 """
 
 from __future__ import annotations
@@ -24,6 +27,8 @@ from __future__ import annotations
 import numpy as np
 import proxsuite
 from scipy.linalg import lapack
+
+from planners import qp_kernel
 
 _FEAS_TOL = 1e-9   # bound violation accepted, relative to max(1, |bound|)
 _DUAL_TOL = 1e-10  # multiplier of the wrong sign accepted
@@ -49,7 +54,7 @@ class DenseQP:
     """Repeated solves of QPs of one shape: ``n`` variables, general rows ``C`` (m, n), a box on every variable."""
 
     def __init__(self, n: int, c: np.ndarray, eps_abs: float = 1e-7, constant_hessian: np.ndarray | None = None,
-                 max_changes: int | None = None, fallback: bool = True):
+                 max_changes: int | None = None, fallback: bool = True, native: bool = True):
         self.n, self.m = n, c.shape[0]
         self._a = np.vstack([np.eye(n), np.asarray(c, dtype=float)])  # all constraint rows
         self._c = aligned_empty(c.shape)
@@ -63,6 +68,11 @@ class DenseQP:
         self._use_fallback = fallback  # False: None when the active set does not settle (no proxsuite)
         self.changes = 0
         self.fallbacks = 0
+        # the C kernel (None: numpy), and the row-major Cholesky factor it takes, per factor
+        self._kernel = qp_kernel.ActiveSetKernel(n, self.m) if native and qp_kernel.available() else None
+        self._linv_rowmajor = (None if self._linv_const is None or self._kernel is None
+                               else np.ascontiguousarray(self._linv_const))
+        self._linv_diagonal = self._linv_rowmajor is not None and not np.any(np.tril(self._linv_rowmajor, -1))
 
     def set_rows(self, c: np.ndarray) -> None:
         """New general rows ``C`` of the same shape (a linearisation that moved); the working set is kept as the
@@ -132,6 +142,22 @@ class DenseQP:
         return -self._backward(linv, q + y @ lam), lam, y
 
     def _active_set(self, linv, q, lo, hi) -> np.ndarray | None:
+        """The active-set iteration from the kept working set: the minimiser, or None (the working set is kept
+        only when it solved). In C where built, else (or where the kernel asks for it) in numpy."""
+        if self._kernel is not None:
+            constant = linv is self._linv_const
+            chol = self._linv_rowmajor if constant else np.ascontiguousarray(linv)
+            status, x, working, changes = self._kernel(self._a, chol, q, lo, hi, self._working, self.max_changes,
+                                                       constant and self._linv_diagonal)
+            self.changes += changes
+            if status == qp_kernel.SOLVED:
+                self._working = working
+                return x
+            if status == qp_kernel.FAILED:
+                return None
+        return self._active_set_numpy(linv, q, lo, hi)
+
+    def _active_set_numpy(self, linv, q, lo, hi) -> np.ndarray | None:
         working = [(r, s) for r, s in self._working if np.isfinite(hi[r] if s > 0 else lo[r])]
         tol = _FEAS_TOL * np.maximum(1.0, np.maximum(np.abs(np.where(np.isfinite(lo), lo, 0.0)),
                                                     np.abs(np.where(np.isfinite(hi), hi, 0.0))))

@@ -135,3 +135,51 @@ def test_projection_onto_inputs_and_their_running_sums_with_many_dependent_bound
         primal, stationarity = _kkt_residual(np.eye(k), -u_hat, c, lo, hi, np.full(k, -7.0), np.full(k, 7.0), x)
         assert primal < 1e-9 and stationarity < 1e-6
     assert qp.fallbacks == 0
+
+
+def _paired_solves(c, h, problems, constant=False):
+    """Each problem solved in sequence (warm starts carried) by the C iteration and by the numpy reference: their
+    answers (None where a QP failed) and final working sets."""
+    kw = {"constant_hessian": h} if constant else {}
+    native, reference = DenseQP(c.shape[1], c, **kw), DenseQP(c.shape[1], c, native=False, **kw)
+    assert native._kernel is not None and reference._kernel is None
+    out = []
+    for g, l_, u_, lb, ub in problems:
+        hh = None if constant else h
+        out.append((native.solve(g, l_, u_, lb, ub, h=hh), reference.solve(g, l_, u_, lb, ub, h=hh),
+                    sorted(native._working), sorted(reference._working)))
+    return out
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_the_c_iteration_takes_the_numpy_references_steps(seed):
+    """planners.qp_kernel against DenseQP._active_set_numpy on the same warm-started sequences: random QPs with few
+    to many active bounds, a diagonal constant Hessian (the guard's projection), dependent rows (the LMPG layer's
+    channel QP) and an infeasible box. Same answers to rounding, the same working sets where they are unique, the
+    same failures."""
+    from planners import qp_kernel
+
+    if not qp_kernel.available():
+        pytest.skip("no C compiler: the numpy path is the only one")
+    rng = np.random.default_rng(seed)
+    scale = [0.05, 0.3, 3.0][seed % 3]
+    h, g, c, l_, u_, lb, ub = _random_qp(rng, n=30, m=24, active_scale=scale)
+    problems = [(g + rng.normal(size=30), l_, u_, lb, ub) for _ in range(8)]
+    problems.append((g, l_, u_, np.ones(30), -np.ones(30)))                     # an empty box: None from both
+    cases = [_paired_solves(c, h, problems)]
+    d = np.diag(np.concatenate([np.ones(20), np.full(10, 1e6)]))                 # jerks and heavy slacks
+    cases.append(_paired_solves(c, d, problems[:-1], constant=True))
+    k, dt = 20, 0.1
+    cum = dt * np.tril(np.ones((k, k)))
+    channel = [(-rng.normal(scale=40.0, size=k), np.full(k, -s0), np.full(k, 3.9 - s0), np.full(k, -7.0),
+                np.full(k, 7.0)) for s0 in rng.uniform(0.0, 3.9, 20)]
+    cases.append(_paired_solves(cum, np.eye(k), channel, constant=True))
+    # rounding differs (loops against BLAS): to 1e-12 relative, 1e-8 with the slacks' 1e6 conditioning; where
+    # bounds are dependent (the channel QP) a tie between equally valid working sets may break either way
+    for case, rtol, same_working in zip(cases, (1e-12, 1e-8, 1e-12), (True, True, False), strict=True):
+        for x_c, x_np, w_c, w_np in case:
+            assert (x_c is None) == (x_np is None)
+            if x_c is not None:
+                np.testing.assert_allclose(x_c, x_np, rtol=rtol, atol=rtol)
+                assert w_c == w_np or not same_working
+    assert any(x is None for x, *_ in cases[0]) and all(x is not None for x, *_ in cases[2])
