@@ -297,6 +297,27 @@ class Track:
         offset = (s - s_hint + 0.5 * self.length) % self.length - 0.5 * self.length
         return float(s_hint + offset)
 
+    def project_chain(self, points: np.ndarray, s_hint: float, window: float = 1.0,
+                      lost_distance: float = 4.0) -> np.ndarray:
+        """``project`` of each of ``points`` (n, 3) in turn, each hinted by the previous one's progress (the first
+        by ``s_hint``): the progresses (n,) along a path that starts near ``s_hint``. The local Newton runs in C
+        where built (the same steps as ``_newton_from``); a point it does not settle is projected here."""
+        points = np.asarray(points, dtype=float)
+        n = len(points)
+        out, s, k = np.empty(n), float(s_hint), 0
+        while k < n:
+            if self._kernel.available:
+                part, done = self._kernel.newton_chain(points[k:], s, window, lost_distance)
+                out[k:k + done] = part[:done]
+                if done:
+                    s = float(part[done - 1])
+                k += done
+                if k == n:
+                    break
+            out[k] = s = self.project(points[k], s, window, lost_distance)
+            k += 1
+        return out
+
     def _newton_from(self, p: np.ndarray, s: float, window: float, lost_distance: float) -> float | None:
         """Newton on f(s) = |p - c(s)|^2 / 2 from the hint, in plain floats (the per-sample fast path).
 

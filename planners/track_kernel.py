@@ -38,20 +38,70 @@ void track_taylor(const double *coef, long m, double h, double length, const dou
         }
     }
 }
+
+/* Track.project's local Newton (Track._newton_from) for n points in turn, each from the previous one's answer
+   (the first from s_hint): out[i] the arc length, or NAN where it did not converge to a local minimum within
+   window of its start and lost_distance of the point (the caller then searches as Track.project does, and the
+   points after it start again from that answer). Returns the index of the first NAN, or n. */
+long track_newton_chain(const double *coef, long m, double h, double length, const double *p, long n,
+                        double s_hint, double window, double lost_distance, double *out) {
+    double s = s_hint, max_step = 0.25 * window;
+    for (long k = 0; k < n; ++k) {
+        double px = p[3 * k], py = p[3 * k + 1], pz = p[3 * k + 2], s0 = s;
+        int done = 0;
+        for (int it = 0; it < 12; ++it) {
+            double sm = fmod(s, length);
+            if (sm < 0.0) sm += length;
+            long i = (long)(sm / h);
+            if (i > m - 1) i = m - 1;
+            double t = sm - (double)i * h, t2 = t * t;
+            const double *c = coef + 12 * i;
+            double cx = c[0] * t2 * t + c[3] * t2 + c[6] * t + c[9];
+            double cy = c[1] * t2 * t + c[4] * t2 + c[7] * t + c[10];
+            double cz = c[2] * t2 * t + c[5] * t2 + c[8] * t + c[11];
+            double dx = 3.0 * c[0] * t2 + 2.0 * c[3] * t + c[6];
+            double dy = 3.0 * c[1] * t2 + 2.0 * c[4] * t + c[7];
+            double dz = 3.0 * c[2] * t2 + 2.0 * c[5] * t + c[8];
+            double ddx = 6.0 * c[0] * t + 2.0 * c[3], ddy = 6.0 * c[1] * t + 2.0 * c[4];
+            double ddz = 6.0 * c[2] * t + 2.0 * c[5];
+            double ex = px - cx, ey = py - cy, ez = pz - cz;
+            double g = -(ex * dx + ey * dy + ez * dz);
+            double hess = dx * dx + dy * dy + dz * dz - (ex * ddx + ey * ddy + ez * ddz);
+            if (hess <= 1e-9) break;
+            double ds = -g / hess;
+            if (ds > max_step) ds = max_step;
+            if (ds < -max_step) ds = -max_step;
+            s += ds;
+            if (fabs(ds) < 1e-9) {
+                done = !(fabs(s - s0) > window || ex * ex + ey * ey + ez * ez > lost_distance * lost_distance);
+                break;
+            }
+        }
+        if (!done) { out[k] = NAN; return k; }
+        out[k] = s;
+    }
+    return n;
+}
 """
 
 _lib = None
+_chain = None
 _tried = False
 
 
 def _load():
-    global _lib, _tried
+    global _lib, _chain, _tried
     if _tried:
         return _lib
     _tried = True
     lib = load_c_kernel("track_taylor", _SOURCE)
     if lib is None:
         return None
+    chain = lib.track_newton_chain
+    chain.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_void_p,
+                      ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_double, ctypes.c_void_p]
+    chain.restype = ctypes.c_long
+    _chain = chain
     fn = lib.track_taylor
     # Raw pointers: ndpointer's per-call checks cost more than the kernel itself.
     fn.argtypes = [ctypes.c_void_p, ctypes.c_long, ctypes.c_double, ctypes.c_double, ctypes.c_void_p, ctypes.c_long,
@@ -80,3 +130,15 @@ class TaylorKernel:
         c, m, h, length = self._args
         self.fn(c, m, h, length, s.ctypes.data, len(s), out.ctypes.data)
         return out
+
+    def newton_chain(self, points: np.ndarray, s_hint: float, window: float,
+                     lost_distance: float) -> tuple[np.ndarray, int]:
+        """Arc lengths (n,) of ``points`` (n, 3) by the local Newton of ``Track.project``, each from the previous
+        one's (the first from ``s_hint``), and the index of the first that did not converge (n if all did; its
+        entry and the later ones are then not computed)."""
+        p = np.ascontiguousarray(points, dtype=np.float64)
+        out = np.empty(len(p))
+        c, m, h, length = self._args
+        done = _chain(c, m, h, length, p.ctypes.data, len(p), float(s_hint), float(window), float(lost_distance),
+                      out.ctypes.data)
+        return out, int(done)

@@ -199,3 +199,23 @@ def test_a_track_without_gates_or_from_a_mapping():
     data = _bad(gates=[])
     track = track_from_mapping(data)
     assert track.gates == () and track.length > 10.0
+
+
+@pytest.mark.parametrize("name", ["lemniscate", "trefoil", "lemniscate3d"])
+def test_a_chain_of_projections_is_project_point_after_point(name):
+    """Track.project_chain (the local Newton in C, each point hinted by the previous one's answer) against
+    Track.project called point after point: the same progresses, bit for bit, including points it cannot settle
+    locally (a jump across the track) that it hands to project's wider search."""
+    track = load_track(name)
+    rng = np.random.default_rng(2)
+    for trial in range(60):
+        s0 = rng.uniform(0, track.length)
+        s = s0 + np.cumsum(rng.uniform(0.0, 0.35, 8))
+        points = track.position(s) + rng.normal(scale=0.4, size=(8, 3))
+        if trial % 10 == 0:
+            points[4] = track.position(s[4] + 0.5 * track.length)     # far along the track: a global search
+        expected, hint = [], s0
+        for p in points:
+            hint = track.project(p, hint)
+            expected.append(hint)
+        assert np.array_equal(track.project_chain(points, s0), np.array(expected))
