@@ -519,8 +519,9 @@ def test_a_planner_node_answers_the_start_warm(tmp_path):
 @rerun_if_the_emulator_slipped
 def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     """``lmpg`` in its own process against ``mpc_cvel``: the race finishes with a verdict, the guard's repairs are
-    counted, and on the wire every reference of lmpg's drone is either a repair (the whole 2 s horizon) or the
-    0.5 s of the policy's own plan its guard checked; the MPC's go out whole."""
+    counted, and on the wire every reference of lmpg's drone is either an SQP repair (the whole 2 s horizon) or
+    the 0.5 s its guard checked of the policy's own plan or of its projection onto the rules; the MPC's go out
+    whole."""
     from groundstation.recording.reader import read_mcap
     from planners.planner_config import load_planner_config
 
@@ -538,10 +539,12 @@ def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     print(f"lmpg: {lmpg['statuses']}, guarded {lmpg['guarded']}; references sent: {knots['d0'].count(whole)} whole, "
           f"{knots['d0'].count(checked)} cut to the checked part")
     assert set(knots["d0"]) <= {whole, checked}, sorted(set(knots["d0"]))
-    # each repaired plan went out whole and each of the policy's own cut (a refused repair re-sends the last plan;
-    # the plan computed as the race finished is not sent)
-    assert knots["d0"].count(whole) >= lmpg["guarded"] - 1 > 0
-    assert knots["d0"].count(checked) >= lmpg["statuses"].get("ok", 0) - lmpg["guarded"] - 1
+    # each SQP repair went out whole and each of the policy's own or projected plans cut (a refused repair re-sends
+    # the last plan; the plan computed as the race finished is not sent)
+    by_sqp = lmpg["guarded"] - lmpg["projected"]
+    assert lmpg["projected"] > 0
+    assert knots["d0"].count(whole) >= by_sqp - 1
+    assert knots["d0"].count(checked) >= lmpg["statuses"].get("ok", 0) - by_sqp - 1
     assert set(knots["d1"]) == {whole}
     assert not _pids_mentioning(str(out)), "processes of the race are still running"
 

@@ -428,9 +428,12 @@ def test_the_planner_plays_the_trained_policy_on_its_fast_path(tmp_path):
 
 
 def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_path):
-    """An untrained policy plans too fast from a fast start; the guard's SQP repairs the plan: a lower cost J
-    than the policy's plan (the SQP's problem: the same cost against the policy's own prediction) and no stage of
-    the next second over the limit (later stages are replanned before they are flown)."""
+    """An untrained policy plans too fast from a fast start; the guard's SQP (the projection off) repairs the
+    plan: a lower cost J than the policy's plan (the SQP's problem: the same cost against the policy's own
+    prediction) and no stage of the next second over the limit (later stages are replanned before they are
+    flown)."""
+    from dataclasses import replace
+
     from planners.lmpg.planner import LMPGPlanner
     from planners.plan import Observation, PlayerState
 
@@ -441,7 +444,8 @@ def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_pat
     track = game.tracks[0]
     rng = np.random.default_rng(7)
     bare = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", guard=False, timed=False)
-    guarded = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    sqp_only = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, projection_iterations=0))
+    guarded = LMPGPlanner(track, game.rules, sqp_only, tmp_path / "checkpoint.pt", timed=False)
     tested = 0
     for _ in range(120):
         s = rng.uniform(0, track.length, 2)
@@ -468,11 +472,27 @@ def test_the_speed_guard_repairs_a_plan_that_would_break_the_speed_limit(tmp_pat
     assert tested >= 5 and guarded.guarded == tested
 
 
+def _shortfall(planner, obs, states):
+    """How far ``states`` break the guard's rules within its horizon: (speed over the role's limit less the guard's
+    margin, m/s; distance short of R3's radius plus the margin from the predicted defender, m), 0 where met."""
+    g = planner._guard_stages
+    limit = planner.rules.max_speed(obs.ego_is_attacker) - planner.guard_margin
+    speed = float(np.max(np.linalg.norm(states[1:1 + g, 3:6], axis=1)) - limit)
+    gap = 0.0
+    if obs.ego_is_attacker:
+        opp_state = planner._state(obs.players[obs.opponent])[0]
+        defender = planner.predict(opp_state, planner._state(obs.players[obs.ego])[0], False)
+        gap = planner.guard_distance - planner._gap(states, defender)
+    return max(speed, 0.0), max(gap, 0.0)
+
+
 def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path):
     """With ``projection_iterations`` set, a plan the guard refuses is first projected (the network's reference
     onto the rules, ``planners.lmpg.safety_projection``): what goes out passes the guard's check, keeps the
-    network's ``dv_theta`` and is marked checked over the guard's horizon only; plans the projection cannot
-    repair go to the SQP as before."""
+    network's ``dv_theta`` and is marked checked over the guard's horizon only. Where the actuation limits cannot
+    meet the rules it is flown short of them ("tolerated"), and the SQP repair (a second solver, the
+    projection switched off) comes no nearer from the same state. Plans the projection cannot repair go to the
+    SQP as before."""
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner
@@ -484,11 +504,13 @@ def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path)
     game = trainer.game
     track = game.tracks[0]
     guard = replace(game.config.lmpg_guard, projection_iterations=4, projection_corridor_m=0.4)
-    planner = LMPGPlanner(track, game.rules, replace(game.config, lmpg_guard=guard), tmp_path / "checkpoint.pt",
-                          timed=False)
+    projecting = replace(game.config, lmpg_guard=guard)
+    planner = LMPGPlanner(track, game.rules, projecting, tmp_path / "checkpoint.pt", timed=False)
+    sqp_only = replace(game.config, lmpg_guard=replace(guard, projection_iterations=0))
     bare = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", guard=False, timed=False)
     rng = np.random.default_rng(11)
     repairs = {"projection": 0, "sqp": 0}
+    tolerated = 0
     for trial in range(160):
         s = rng.uniform(0, track.length)
         players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si) + rng.normal(scale=0.1, size=3),
@@ -497,9 +519,17 @@ def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path)
         plan = planner.plan(obs)
         if plan.status is not PlanStatus.OK:
             continue
-        if plan.extras["repair"] != "sqp":      # (a converged SQP repair is flown as the MPC would fly it)
-            opp_state = planner._state(players[obs.opponent])[0]
-            assert planner._unsafe(obs, plan.states, planner._defenders(obs, opp_state, plan.opponent)) == ""
+        opp_state = planner._state(players[obs.opponent])[0]
+        unsafe = planner._unsafe(obs, plan.states, planner._defenders(obs, opp_state, plan.opponent))
+        if plan.extras["tolerated"]:
+            tolerated += 1
+            assert plan.extras["repair"] == "projection" and unsafe
+            repaired = LMPGPlanner(track, game.rules, sqp_only, tmp_path / "checkpoint.pt", timed=False).plan(obs)
+            assert repaired.extras["repair"] == "sqp"
+            ours, theirs = _shortfall(planner, obs, plan.states), _shortfall(planner, obs, repaired.states)
+            assert ours[0] <= theirs[0] + 0.02 and ours[1] <= theirs[1] + 0.02, (unsafe, ours, theirs)
+        elif plan.extras["repair"] != "sqp":      # (a converged SQP repair is flown as the MPC would fly it)
+            assert unsafe == ""
         if not plan.extras["guarded"]:
             continue
         repairs[plan.extras["repair"]] += 1
@@ -507,8 +537,21 @@ def test_the_projection_repairs_first_and_the_sqp_takes_what_it_cannot(tmp_path)
             assert plan.checked_s == pytest.approx(guard.horizon_s)
             np.testing.assert_allclose(plan.inputs[:, 3], bare.plan(obs).inputs[:, 3])   # dv_theta: the layer's
             np.testing.assert_allclose(plan.states, planner.model.rollout(plan.states[0], plan.inputs), atol=1e-9)
-    assert repairs["projection"] >= 5 and repairs["sqp"] >= 5, repairs
+    assert repairs["projection"] >= 20 and tolerated >= 3, (repairs, tolerated)
     assert planner.projected == repairs["projection"] and planner.guarded == sum(repairs.values())
+    assert planner.tolerated == tolerated
+
+    # a projection that fails hands the plan to the SQP
+    planner = LMPGPlanner(track, game.rules, projecting, tmp_path / "checkpoint.pt", timed=False)
+    planner._projection = lambda *args, **kwargs: None
+    for _ in range(40):
+        s = rng.uniform(0, track.length)
+        players = tuple(PlayerState(track.position(si), 2.6 * track.tangent(si), np.zeros(3), float(si))
+                        for si in (s, s + 1.5))
+        plan = planner.plan(Observation(0.0, 1, players, 0))
+        if plan.extras and plan.extras.get("guarded"):
+            assert plan.extras["repair"] == "sqp"
+    assert planner.guarded >= 5 and planner.projected == 0
 
 
 def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(tmp_path):
@@ -526,9 +569,10 @@ def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(t
     trainer._save(tmp_path / "checkpoint.pt")
     game = trainer.game
     track = game.tracks[0]
-    starved_cfg = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, repair_time_budget_s=1e-9))
+    sqp_only = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, projection_iterations=0))
+    starved_cfg = replace(sqp_only, lmpg_guard=replace(sqp_only.lmpg_guard, repair_time_budget_s=1e-9))
     starved = LMPGPlanner(track, game.rules, starved_cfg, tmp_path / "checkpoint.pt", timed=True)
-    patient = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    patient = LMPGPlanner(track, game.rules, sqp_only, tmp_path / "checkpoint.pt", timed=False)
     limit = game.rules.max_speed(True) - starved.guard_margin
     g = starved._guard_stages
     rng = np.random.default_rng(7)
@@ -559,9 +603,12 @@ def test_a_repair_stopped_by_its_time_budget_is_not_flown_while_still_too_fast(t
 
 def test_a_drone_is_sent_only_the_part_of_an_lmpg_plan_its_guard_checked(tmp_path):
     """The guard checks the policy's own plan over ``horizon_s`` only (beyond, most run over the limits), so the
-    reference a HIL drone gets ends there; a repair (an SQP solution) goes out whole, and so does any MPC plan.
+    reference a HIL drone gets ends there, as it does for a projected plan (the rules only over that horizon); an
+    SQP repair goes out whole, and so does any MPC plan.
     The drone's sampler of the reference as received (onboard.protocol, float32 on the wire) against the
     planner's (Plan.sample)."""
+    from dataclasses import replace
+
     from groundstation.planner_node import reference_of
     from onboard import protocol as P
     from planners.lmpg.planner import LMPGPlanner
@@ -572,21 +619,23 @@ def test_a_drone_is_sent_only_the_part_of_an_lmpg_plan_its_guard_checked(tmp_pat
     trainer._save(tmp_path / "checkpoint.pt")
     game = trainer.game
     track = game.tracks[0]
-    planner = LMPGPlanner(track, game.rules, game.config, tmp_path / "checkpoint.pt", timed=False)
+    sqp_only = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, projection_iterations=0))
+    planners = [LMPGPlanner(track, game.rules, cfg, tmp_path / "checkpoint.pt", timed=False)
+                for cfg in (game.config, sqp_only)]
     rng = np.random.default_rng(3)
-    seen = {True: 0, False: 0}
-    for trial in range(80):
+    seen = {"": 0, "projection": 0, "sqp": 0}
+    for trial in range(160):
         s = rng.uniform(0, track.length)
         speed, acc = (0.3, 0.0) if trial % 2 else (2.6, 0.5)
         players = tuple(PlayerState(track.position(si), speed * track.tangent(si) + rng.normal(scale=0.1, size=3),
                                     rng.normal(scale=acc, size=3), float(si)) for si in (s, s + 1.5))
-        plan = planner.plan(Observation(0.0, 0, players, 0))
-        guarded = plan.extras["guarded"]
-        seen[guarded] += 1
+        plan = planners[(trial // 2) % 2].plan(Observation(0.0, 0, players, 0))
+        repair = plan.extras["repair"]
+        seen[repair] += 1
         ref = P.Reference.decode(reference_of(plan, 10**9, 0, 1).encode())
-        if guarded:
+        if repair == "sqp":
             assert plan.checked_s is None and ref.knots == plan.horizon + 1
-        else:
+        else:       # the policy's plan, or its reference projected onto the guard's rules over its horizon
             assert plan.checked_s == pytest.approx(game.config.lmpg_guard.horizon_s)
             assert ref.duration_s == pytest.approx(plan.checked_s)
         for t in np.linspace(0.0, ref.duration_s, 23):
@@ -916,7 +965,8 @@ def test_the_guard_repairs_a_defender_to_the_speed_the_mpcs_plan():
     assert trained_margin > config.margins.speed_mps + 0.2
     for flag, expected in ((False, config.planned_speed(rules, False)),
                            (True, rules.max_speed(False) - trained_margin)):
-        cfg = replace(config, lmpg_guard=replace(config.lmpg_guard, repair_at_trained_speed=flag))
+        cfg = replace(config, lmpg_guard=replace(config.lmpg_guard, repair_at_trained_speed=flag,
+                                                 projection_iterations=0))
         plan = LMPGPlanner(track, rules, cfg, GUARD_FIXTURE, timed=False).plan(obs)
         assert plan.extras["guarded"] and plan.extras["repair"] == "sqp"
         cruise = np.linalg.norm(plan.states[10:, 3:6], axis=1)     # from 1 s on, slowed from the overtake
@@ -941,7 +991,7 @@ def test_the_repair_can_start_from_the_previous_plan_instead_of_the_policys():
                            np.array([0.844, 1.755, -0.002]), 9.136))
     plans = {}
     for start in ("policy", "previous"):
-        cfg = replace(default, lmpg_guard=replace(default.lmpg_guard, repair_warm_start=start))
+        cfg = replace(default, lmpg_guard=replace(default.lmpg_guard, repair_warm_start=start, projection_iterations=0))
         planner = LMPGPlanner(track, rules, cfg, model_path("lmpg_lemniscate"), timed=False)
         first = planner.plan(Observation(5.3, 0, players, 1))
         obs = Observation(5.35, 0, players, 1)
@@ -1065,6 +1115,8 @@ def test_distillation_labels_are_the_guards_sqp_plans_and_the_fit_moves_the_stud
     from tools.lmpg_distill import REPAIR_EVERY_STEP_MPS, describe_checkpoint, fit_student, teacher_labels
 
     track, rules, config = load_track("lemniscate"), load_rules("high"), load_planner_config()
+    # the tool's teacher repairs by its SQP, the projection off
+    config = replace(config, lmpg_guard=replace(config.lmpg_guard, projection_iterations=0))
     teacher = model_path("lmpg_lemniscate")
     rng = np.random.default_rng(5)
     n, s = 4, np.array([1.0, 3.0, 6.5, 9.0])

@@ -9,7 +9,7 @@ import pytest
 
 from planners.dynamics import NX, PointMassModel
 from planners.lmpg.qp_layer import ChannelProjector
-from planners.lmpg.safety_projection import SafetyProjection
+from planners.lmpg.safety_projection import _SLACK_WEIGHT, SafetyProjection
 from planners.planner_config import load_planner_config
 from planners.rules import load_rules
 
@@ -50,8 +50,10 @@ def test_where_no_rule_binds_it_is_the_layers_projection(setup):
         np.testing.assert_allclose(out, us, atol=1e-8)
 
 
-def _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, v_max, defender, radius):
-    """The first linearisation's QP, built from rollouts of unit jerks (the model is linear), as proxsuite's."""
+def _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, v_max, defender, radius, slack_weight=None):
+    """The first linearisation's QP, built from rollouts of unit jerks (the model is linear), as proxsuite's; with
+    ``slack_weight``, every rule row elastic (a slack of its own, costing ``slack_weight / 2`` its square).
+    Returns its jerks (K, 3) and the rule rows' violations there (m, m/s; without their slacks)."""
     n = 3 * K
     base = model.rollout(x0, np.column_stack([np.zeros((K, 3)), us[:, 3]]))
     cols = []
@@ -82,16 +84,31 @@ def _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, v_max, defender, ra
             rows.append(m @ d[k, 0:3])
             lo.append(radius - m @ (base[k + 1, 0:3] - defender[k + 1]))
             hi.append(np.inf)
-    qp = proxsuite.proxqp.dense.QP(n, 0, len(rows), True)
+    rows, box = np.array(rows), np.full(n, limits.jerk_max)
+    hess, grad = np.eye(n), -u_hat[:, :3].ravel()
+    if slack_weight is not None:
+        rule = np.arange(3 * K, len(rows))
+        elastic = np.zeros((len(rows), len(rule)))
+        elastic[rule, np.arange(len(rule))] = 1.0
+        rows = np.hstack([rows, elastic])
+        hess = np.diag(np.concatenate([np.ones(n), np.full(len(rule), slack_weight)]))
+        grad = np.concatenate([grad, np.zeros(len(rule))])
+        box = np.concatenate([box, np.full(len(rule), 1e20)])
+    qp = proxsuite.proxqp.dense.QP(len(grad), 0, len(rows), True)
     qp.settings.eps_abs = 1e-10
     qp.settings.eps_rel = 0.0
-    box = np.full(n, limits.jerk_max)
-    qp.init(np.eye(n), -u_hat[:, :3].ravel(), None, None, np.array(rows), np.array(lo), np.array(hi), -box, box)
+    qp.init(hess, grad, None, None, rows, np.array(lo), np.array(hi), -box, box)
     qp.solve()
-    return np.array(qp.results.x).reshape(K, 3)
+    jerk = np.array(qp.results.x)[:n]
+    value = rows[3 * K:, :n] @ jerk
+    violation = np.maximum(np.array(lo)[3 * K:] - value, value - np.array(hi)[3 * K:])
+    return jerk.reshape(K, 3), violation
 
 
 def test_one_linearisation_matches_proxsuite_on_the_qp_built_from_rollouts(setup):
+    """The elastic QP against proxsuite on the same QP built from rollouts; its rule rows met to 1 cm (cm/s) where
+    the hard-constrained QP meets them: well inside the guard's margins beyond the projection's targets (5 cm,
+    12.5 cm/s). The first stages give: a millimetre there takes several m/s^3 of jerk (6.6 mm/s in one trial)."""
     model, limits, rng, layer, proj = _tools(setup, 1, 1)
     for trial in range(6):
         x0 = _state([2.7, 0.3, 0.0], rng.normal(scale=1.0, size=3))
@@ -103,8 +120,11 @@ def test_one_linearisation_matches_proxsuite_on_the_qp_built_from_rollouts(setup
             closing = np.minimum(0.6, 0.7 - 0.05 * np.arange(K + 1))[:, None] * np.array([0.0, 1.0, 0.0])
             defender = model.rollout(x0, us)[:, 0:3] + closing              # closing in beside the plan
         out = proj(x0, u_hat, us, 2.75, defender, 0.5, lambda xs: True)
-        reference = _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, 2.75, defender, 0.5)
+        reference, violation = _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, 2.75, defender, 0.5,
+                                                          _SLACK_WEIGHT)
         np.testing.assert_allclose(out[:, :3], reference, atol=1e-6)
+        _, hard_violation = _linearised_qp_by_rollouts(model, limits, x0, u_hat, us, 2.75, defender, 0.5)
+        assert hard_violation.max() < 1e-6 and violation.max() < 1e-2
         np.testing.assert_array_equal(out[:, 3], us[:, 3])               # dv_theta: the layer's
 
 
@@ -164,5 +184,7 @@ def test_the_corridor_rows_keep_the_plan_near_the_centre_line(setup):
             off = np.abs(np.column_stack([xs[1:1 + G, 1], xs[1:1 + G, 2] - 1.0]))
             return bool(off.max() <= width + 1e-9)
 
-        out = proj(x0, u_hat, us, 1e3, None, 0.0, inside, centre, width)
+        # asked for 1 cm inside the check, as the planner asks for its margins inside the guard's: an elastic row is
+        # met to the slack its weight leaves (well under a millimetre here)
+        out = proj(x0, u_hat, us, 1e3, None, 0.0, inside, centre, width - 0.01)
         assert out is not None and inside(model.rollout(x0, out))

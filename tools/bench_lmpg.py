@@ -3,8 +3,8 @@
 Latency: a race of two mpc_cvel players is recorded (so the states are the ones a race visits); every planner
 answers that sequence from both players' seats (``tools.bench_planners.solve_sequence``), one thread, budgets on
 as in async mode. Ratios are to mpc_cvel, run in the same process. ``repaired``: the plans ``lmpg``'s guard did
-not fly as the policy made them (its SQP or projection replaced them): the guarded planner's latency is the
-repair's wherever that count is high.
+not fly as the policy made them (``by SQP``: of those, the ones its SQP replaced, the rest its projection
+repaired): the guarded planner's latency is the repair's wherever that count is high.
 
 Throughput: gradient steps per second of simultaneous gradient play (``groundstation.train.Trainer.update``) on
 one epoch's rollout data, at the configured batch size, one thread; and rollout states per second.
@@ -36,10 +36,10 @@ from sim_hil.execution import ExecutionMode  # noqa: E402
 from tools.bench_planners import observations, solve_sequence, summarise  # noqa: E402
 
 
-def register_variants(name: str, projection_iterations: int) -> list[str]:
-    """``lmpg_unguarded``: the same checkpoint with the speed guard off (the bare policy's latency), and, with
-    ``projection_iterations`` > 0, ``lmpg_projected``: its guard repairing by the projection first
-    (``lmpg_guard.projection_iterations``). Returns the names registered."""
+def register_variants(name: str) -> list[str]:
+    """``lmpg_unguarded``: the same checkpoint with the guard off (the bare policy's latency), and ``lmpg_sqp``:
+    its guard repairing by the SQP only (``lmpg_guard.projection_iterations`` 0, the default before the elastic
+    projection). Returns the names registered."""
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner, model_path
@@ -52,16 +52,13 @@ def register_variants(name: str, projection_iterations: int) -> list[str]:
     def unguarded(ctx):
         return LMPGPlanner(ctx.track, ctx.rules, ctx.config, checkpoint(ctx), "lmpg_unguarded", guard=False)
 
-    def projected(ctx):
-        guard = replace(ctx.config.lmpg_guard, projection_iterations=projection_iterations)
-        return LMPGPlanner(ctx.track, ctx.rules, replace(ctx.config, lmpg_guard=guard), checkpoint(ctx),
-                           "lmpg_projected")
+    def sqp_only(ctx):
+        guard = replace(ctx.config.lmpg_guard, projection_iterations=0)
+        return LMPGPlanner(ctx.track, ctx.rules, replace(ctx.config, lmpg_guard=guard), checkpoint(ctx), "lmpg_sqp")
 
     register("lmpg_unguarded", unguarded)
-    if projection_iterations <= 0:
-        return ["lmpg_unguarded"]
-    register("lmpg_projected", projected)
-    return ["lmpg_unguarded", "lmpg_projected"]
+    register("lmpg_sqp", sqp_only)
+    return ["lmpg_unguarded", "lmpg_sqp"]
 
 
 def bench_training(track: str, seconds: float) -> dict:
@@ -100,8 +97,6 @@ def main(argv=None) -> int:
     parser.add_argument("--stride", type=int, default=5, help="every N-th world step (5 = every 50 ms)")
     parser.add_argument("--lmpg", default="lmpg", help="the LMPG planner: lmpg, lmpg_gen or lmpg@CHECKPOINT")
     parser.add_argument("--planners", nargs="+", default=["mpc_cvel", "mpg"], help="the others")
-    parser.add_argument("--projection-iterations", type=int, default=4,
-                        help="lmpg_projected: the guard's projection first, this many linearisations (0: not run)")
     parser.add_argument("--train-seconds", type=float, default=30.0, help="throughput measurement (0: skip)")
     parser.add_argument("--out", help="write the tables as JSON here")
     args = parser.parse_args(argv)
@@ -113,20 +108,20 @@ def main(argv=None) -> int:
                                      args.seed, laps=args.laps))
         obs_seq = observations(outcome.log, args.stride)
         ctx = PlannerContext(outcome.track, load_rules(args.speed), cfg, timed=True)
-        names = [args.lmpg, *register_variants(args.lmpg, args.projection_iterations), *args.planners]
+        names = [args.lmpg, *register_variants(args.lmpg), *args.planners]
         rows = [summarise(name, solve_sequence(name, ctx, obs_seq, 2)) for name in names]
         training = bench_training(args.track, args.train_seconds) if args.train_seconds > 0 else None
     base = next((r for r in rows if r["planner"] == "mpc_cvel"), None)
     print(f"\nSolve times on {len(obs_seq)} race states ({args.track}, {args.speed}), both seats, one thread")
     head = (f"{'planner':28s} {'solves':>6s} {'p50 ms':>8s} {'p90 ms':>8s} {'p99 ms':>8s} {'max ms':>8s} "
-            f"{'failures':>8s} {'repaired':>8s} {'p50/cvel':>8s}")
+            f"{'failures':>8s} {'repaired':>8s} {'by SQP':>8s} {'p50/cvel':>8s}")
     print(head)
     print("-" * len(head))
     for r in rows:
         s = r["solve_time_ms"]
         ratio = f"{s['p50'] / base['solve_time_ms']['p50']:.3f}" if base else "-"
         print(f"{r['planner'][:28]:28s} {r['solves']:6d} {s['p50']:8.3f} {s['p90']:8.3f} {s['p99']:8.3f} "
-              f"{s['max']:8.3f} {r['failures']:8d} {r['repaired']:8d} {ratio:>8s}")
+              f"{s['max']:8.3f} {r['failures']:8d} {r['repaired']:8d} {r['repairs'].get('sqp', 0):8d} {ratio:>8s}")
     if training:
         print(f"\nTraining ({args.track}, from scratch, one thread): {training['steps_per_s']} gradient steps/s "
               f"at batch {training['batch_size']} ({training['samples_per_s']} samples/s); rollouts "

@@ -11,7 +11,8 @@ network is fitted to that SQP's answers on the states races visit, in rounds of 
 2. label each state from both seats with the teacher's guard repairing every plan (``lmpg_guard.margin_mps``
    5 m/s: every plan is "over" R6 less the margin, so the SQP answers every state; ``timed=False``, no wall-clock
    budget, so the labels do not depend on the machine's load; ``--labels as_flown``: the teacher's guard as
-   configured, so its policy's plan wherever the guard accepts it);
+   configured, so its policy's plan wherever the guard accepts it; either way the guard repairs by its SQP, not
+   by the projection, ``lmpg_guard.projection_iterations`` 0);
 3. fit both networks of the student (starting from the previous round's) on all labels so far, each state from
    both seats (the planner flies network 0 from either), by the warm start's least squares in the inputs
    (``groundstation.warm_start.fit``).
@@ -108,6 +109,9 @@ def _label_chunk(job) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
     torch.set_num_threads(1)
     track, rules, config = load_track(track_name), load_rules("high"), load_planner_config()
+    # the labels are the guard's SQP repairs (the recipe the shipped model was distilled with): its projection
+    # stays next to the policy's own reference, and a student fitted to that would learn little it does not know
+    config = replace(config, lmpg_guard=replace(config.lmpg_guard, projection_iterations=0))
     if margin is not None:
         config = replace(config, lmpg_guard=replace(config.lmpg_guard, margin_mps=margin))
     if collision_m is not None:

@@ -23,10 +23,14 @@ triggers, which ``Plan.extras["guarded"]`` records (and the race log counts); it
 (``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair that fails, or stops unconverged (the SQP's
 wall-clock budget on a loaded machine) while the plan still breaks one of the guard's conditions, is not flown: the
 planner keeps its previous plan (``FALLBACK``, counted in ``guard_rejections``), as the MPCs do when their solve
-fails. A converged repair is flown as the MPC would fly it. With ``lmpg_guard.projection_iterations`` > 0 the guard
-first projects the network's reference onto the rules it checks (``planners.lmpg.safety_projection``: the layer's QP
-with R6, R3 and a corridor added, linearised), and only what that cannot repair goes to the SQP
-(``Plan.extras["repair"]``: "projection" or "sqp").
+fails. A converged repair is flown as the MPC would fly it. With ``lmpg_guard.projection_iterations`` > 0 (the
+default) the guard first projects the network's reference onto the rules it checks
+(``planners.lmpg.safety_projection``: the layer's QP with R6, R3 and a corridor added, linearised and elastic), and
+only what that cannot repair goes to the SQP (``Plan.extras["repair"]``: "projection" or "sqp"). Where the actuation
+limits cannot meet the rules at all (the drone already too close, or too fast in the first 0.1-0.2 s), a projected
+plan is judged against what they could attain there instead (``Plan.extras["tolerated"]``), as a converged SQP
+repair is flown: on 368 race states the SQP came no nearer to the rules in any of the 27 such states. Projection
+first: solve p99 2.4 ms instead of 8.2 in target-1 races, 35 of 40 won against 34 (docs/results.md).
 """
 
 from __future__ import annotations
@@ -42,7 +46,7 @@ from planners.dynamics import NU
 from planners.lmpg.encoding import ObservationSpec, encode_one, lookahead_rows
 from planners.lmpg.policy import NetworkShape, NumpyMLP, PolicyNet
 from planners.lmpg.qp_layer import ChannelProjector
-from planners.lmpg.safety_projection import SafetyProjection
+from planners.lmpg.safety_projection import Attainable, SafetyProjection
 from planners.mpc import SinglePlayerProblem, constant_acceleration_prediction, constant_velocity_prediction
 from planners.plan import Observation, Plan, PlanStatus, initial_state
 from planners.planner_config import PlannerConfig
@@ -112,6 +116,11 @@ def slow_to_speed(states: np.ndarray, dt: float, v_max: float) -> np.ndarray:
     return out
 
 
+# the projection's attainable values hold to its linearisation's accuracy (an R6 cut under-estimates a speed by
+# up to ~5 mm/s where the plan turns): a plan is judged against them this much looser (m, m/s)
+_ATTAINABLE_TOL = 0.01
+
+
 class LMPGPlanner:
     def __init__(self, track: Track, rules: Rules, config: PlannerConfig, checkpoint: Path, name: str = "lmpg",
                  relax: float = 0.0, guard: bool = True, timed: bool = True):
@@ -148,6 +157,7 @@ class LMPGPlanner:
             if self.guard and iterations > 0 else None
         self.guarded = 0
         self.projected = 0          # guarded plans repaired by the projection (the rest by the SQP)
+        self.tolerated = 0          # ... of which flown short of the guard's rules by what the limits could not meet
         self.guard_rejections = 0   # repairs that failed, or stopped unconverged and still unsafe: previous plan
         self.last: Plan | None = None
         self._last_attacking_t: float | None = None   # the last plan's time (s) as the attacker: R6's grace
@@ -219,7 +229,7 @@ class LMPGPlanner:
         if us is None:
             return self._fallback(obs, start, "the trajectory QP failed")
         states = self.model.rollout(ego_state, us)
-        guarded, repair = False, ""
+        guarded, repair, tolerated = False, "", False
         defenders = self._defenders(obs, opp_state, prediction)
         if self.guard and self._unsafe(obs, states, defenders):
             # repaired against the defender (hypothesis) the policy's plan comes closest to
@@ -228,6 +238,8 @@ class LMPGPlanner:
             if projected is not None:
                 us, states, repair = projected, self.model.rollout(ego_state, projected), "projection"
                 self.projected += 1
+                tolerated = self._projection.tolerated
+                self.tolerated += tolerated
             else:
                 repaired = self._guard(obs, ego_state, us, nearest)
                 problem = ""
@@ -251,7 +263,7 @@ class LMPGPlanner:
         # (an SQP repair is a solution over the whole horizon)
         checked = None if repair == "sqp" or not self.guard else self._guard_stages * self.model.dt
         plan = Plan(obs.t, self.model.dt, states, us, PlanStatus.OK, prediction, 1, time.perf_counter() - start,
-                    extras={"guarded": guarded, "repair": repair}, checked_s=checked)
+                    extras={"guarded": guarded, "repair": repair, "tolerated": tolerated}, checked_s=checked)
         self.last = plan
         return plan
 
@@ -270,25 +282,45 @@ class LMPGPlanner:
 
     def _gap(self, states: np.ndarray, defender: np.ndarray) -> float:
         """The least distance (m) of ``states`` from ``defender`` over the guard's horizon."""
-        g = self._guard_stages
-        return float(np.min(np.linalg.norm(states[1:1 + g, 0:3] - defender[1:1 + g, 0:3], axis=1)))
+        return float(np.min(self._gaps(states, defender)))
 
-    def _unsafe(self, obs: Observation, states: np.ndarray, defenders: list[tuple[str, np.ndarray]]) -> str:
+    def _gaps(self, states: np.ndarray, defender: np.ndarray) -> np.ndarray:
+        """The distances (m) of ``states`` from ``defender`` at the guard's stages (g,)."""
+        g = self._guard_stages
+        return np.linalg.norm(states[1:1 + g, 0:3] - defender[1:1 + g, 0:3], axis=1)
+
+    def _unsafe(self, obs: Observation, states: np.ndarray, defenders: list[tuple[str, np.ndarray]],
+                attainable: Attainable | None = None, against: np.ndarray | None = None) -> str:
         """Why ``states`` (K + 1, 11) must not be flown, within the guard's horizon: '' if they may.
-        ``defenders``: the defender's futures to keep clear of (:meth:`_defenders`; empty as the defender)."""
+        ``defenders``: the defender's futures to keep clear of (:meth:`_defenders`; empty as the defender).
+        With ``attainable`` (the projection's report where the actuation limits could not meet its rules, for
+        the defender ``against``), each stage's thresholds are relaxed to what could be attained there."""
         g = self._guard_stages
         limit = self.rules.max_speed(obs.ego_is_attacker) - self.guard_margin
         limits = self._speed_limits(obs, limit)
+        if attainable is not None:
+            limits = np.maximum(limits, attainable.speed_mps + _ATTAINABLE_TOL)
         over = np.linalg.norm(states[1:1 + g, 3:6], axis=1) - limits
         k = int(np.argmax(over))
         if over[k] > 0:
             why = "its speed now, within R6's grace" if limits[k] > limit else "R6 less the guard's margin"
+            if attainable is not None and limits[k] > limit:
+                why = "what the actuation limits attain"
             return f"speed {over[k] + limits[k]:.2f} m/s at {self._times[k]:.2f} s over {limits[k]:.3f} ({why})"
         for which, defender in defenders:
-            gap = self._gap(states, defender)
-            if gap < self.guard_distance:
-                return f"{gap:.2f} m from the {which} defender (R3 needs {self.guard_distance:.2f} with the margin)"
-        if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
+            need = np.full(g, self.guard_distance)
+            if attainable is not None and defender is against:
+                need = np.minimum(need, attainable.gap_m - _ATTAINABLE_TOL)
+            short = need - self._gaps(states, defender)
+            k = int(np.argmax(short))
+            if short[k] > 0:
+                attained = ", or what the limits attain" if need[k] < self.guard_distance else ""
+                return (f"{need[k] - short[k]:.2f} m from the {which} defender at {self._times[k]:.2f} s (R3 needs "
+                        f"{need[k]:.2f} with the margin{attained})")
+        width = self.guard_corridor
+        if attainable is not None and width > 0:
+            width = np.maximum(width, attainable.offset_m + _ATTAINABLE_TOL)
+        if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress, width):
             return f"further than {self.guard_corridor} m from the centre line"
         return ""
 
@@ -308,13 +340,14 @@ class LMPGPlanner:
         limits[obs.t + self._times[:self._guard_stages] < hold_until] = max(limit, now)
         return limits
 
-    def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
-        """Whether any of ``positions`` (n, 3) is further than the guard's corridor from the centre line (gates
-        (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
+    def _off_corridor(self, positions: np.ndarray, progress: float, width: float | np.ndarray | None = None) -> bool:
+        """Whether any of ``positions`` (n, 3) is further than the guard's corridor (or ``width``, per position)
+        from the centre line (gates (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
         if self.guard_corridor <= 0:
             return False
         points, _ = self._centre(positions, progress)
-        return bool(np.any(np.linalg.norm(positions - points, axis=1) > self.guard_corridor))
+        width = self.guard_corridor if width is None else width
+        return bool(np.any(np.linalg.norm(positions - points, axis=1) > width))
 
     def _project_safely(self, obs: Observation, ego_state: np.ndarray, u_hat: np.ndarray, us: np.ndarray,
                         prediction: np.ndarray | None, defenders: list[tuple[str, np.ndarray]]) -> np.ndarray | None:
@@ -330,17 +363,14 @@ class LMPGPlanner:
         return self._projection(ego_state, u_hat, us, speeds, defender, cfg.planned_collision_radius(self.rules),
                                 lambda xs: not self._unsafe(obs, xs, defenders),
                                 lambda p: self._centre(p, obs.players[obs.ego].progress),
-                                self.config.lmpg_guard.projection_corridor_m)
+                                self.config.lmpg_guard.projection_corridor_m,
+                                lambda xs, attainable: not self._unsafe(obs, xs, defenders, attainable, prediction))
 
     def _centre(self, positions: np.ndarray, progress: float) -> tuple[np.ndarray, np.ndarray]:
         """The centre-line points nearest to ``positions`` (n, 3), in order from ``progress``, and their unit
         tangents."""
-        s, points, tangents = progress, [], []
-        for p in positions:
-            s = self.track.project(p, s)
-            points.append(self.track.position(s))
-            tangents.append(self.track.tangent(s))
-        return np.array(points), np.array(tangents)
+        rows = self.track.taylor_rows(self.track.project_chain(positions, progress))
+        return rows[:, 1:4], rows[:, 4:7] / np.linalg.norm(rows[:, 4:7], axis=1, keepdims=True)
 
     def _guard(self, obs: Observation, ego_state: np.ndarray, us: np.ndarray, prediction: np.ndarray | None):
         """The SQP's answer to this step's problem (any status), from the policy's strategy ``us`` or, with

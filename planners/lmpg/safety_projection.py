@@ -4,31 +4,41 @@ LMPG's layer (paper Sec. V) returns the feasible strategy closest to the network
 under the dynamics and the actuation limits. Where that plan breaks a rule the guard checks
 (``planners.lmpg.planner``) within its first ``g`` stages — the role's speed limit (R6) or, for the attacker,
 the distance to the predicted defender (R3) — this module solves the same projection with those rules added as
-hard constraints, linearised about the current plan (sequential convex projection):
+constraints, linearised about the current plan (sequential convex projection):
 
     min_J  1/2 |J - J_hat|^2   s.t.  a_lo <= a_k(J) <= a_hi                        (actuation, every stage)
                                      n_k . v_k(J) <= v_max            k <= g, n_k = v_k / |v_k|   (R6)
                                      m_k . (p_k(J) - q_k) >= r        k <= g, m_k = (p_k - q_k) / |p_k - q_k|  (R3)
                                      |e . (p_k(J) - c_k)| <= w        k <= g, e: the centre line's normals at
-                                                                      c_k, the point nearest p_k (corridor)
+                                                                      c_k, the point nearest the layer's p_k
+                                                                      (corridor)
 
 over the three jerk channels ``J`` (K, 3) (``dv_theta`` does not move the drone and keeps the layer's value);
 ``p_k, v_k, a_k`` are exact linear functions of ``J`` (the condensed planner model). The loop re-linearises
 until the plan passes the guard's own check or ``iterations`` are spent. R3's row is a supporting half-space of
 the (non-convex) outside of the ball, so meeting it meets R3; R6's row is a cut of the convex ball, which a
 plan that turns can meet while still too fast, so the cuts of every iterate are kept (Kelley's cutting planes:
-the polyhedron closes in on the ball). A rule row no jerk in the box can meet (the drone already too close,
-too fast or too wide in the first stages) asks for what the box allows. One dense 60-variable QP per iteration
-with the exact active-set solver of ``planners.qp``, warm-started from the previous iteration's active set.
+the polyhedron closes in on the ball).
 
-Measured (docs/results.md, 40 async races against ``mpc_cvel`` on the lemniscate, load ~2): lmpg's solve p50
-1.25 ms against 4.7 ms with the SQP repairing every guarded plan; 70-75 % won against 80-88 % (the SQP
-repairs the 16-20 % of guarded plans the projection cannot).
+Every rule row is elastic: it has a slack of its own, penalised by ``_SLACK_WEIGHT`` (1e6 against the jerk's unit
+weight), so the QP is always feasible and a rule the actuation limits cannot meet (the drone already too close,
+too fast or too wide in the first stages) is met as nearly as they allow, jointly with the others. Such an iterate
+reports what the rules could attain (``Attainable``, per stage) and may be flown if the guard's check relaxed to
+those values passes (``tolerate``): on 368 race states (``tools.bench_lmpg``) the SQP the guard runs instead came
+no nearer to the rules in any of the 27 such states. (The rows were hard before, and one the box could not meet
+asked for the most the box allows: 36 of 90 repairs infeasible, spending up to 30 ms of active-set changes to say
+so.) One dense QP of 3K jerks and a slack per rule row, by the exact active-set solver of ``planners.qp``,
+warm-started from the previous iteration's active set.
+
+Measured (docs/results.md, "The guard's projection, elastic"; 40 async races against ``mpc_cvel`` on the
+lemniscate, same hour): lmpg's race p99 2.4 ms against 8.2 with the SQP repairing every guarded plan, 35 won
+against 34; on the bench's 368 states it repairs all 90 guarded plans (the SQP none).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -36,6 +46,25 @@ from planners.dynamics import NU, NX, ActuationLimits, PointMassModel
 from planners.qp import DenseQP
 
 _JERK = 3
+# a rule row's slack (m or m/s) costs this against a unit of (jerk change)^2. A row of a late stage that can be
+# met is met to ~1e-4; one of the first stages, where a millimetre takes several m/s^3 of jerk, is held about as
+# firmly as the SQP's penalties hold it (the same attained distances in the 27 states of the module docstring).
+# Rows scaled to unit jerk gradients (a uniform hardness) made the active set cycle in 19 of 90 repairs
+_SLACK_WEIGHT = 1.0e6
+_SLACK_TOL = 1.0e-3     # a slack above this (m or m/s): the row could not be met within the actuation limits
+_MAX_CHANGES = 120      # active-set changes per QP (the QP is feasible; more is cycling)
+
+
+@dataclass(frozen=True)
+class Attainable:
+    """What the linearised rules could attain within the actuation limits where some could not be met, per
+    stage 1..g (values of the rows at the QP's solution, to the linearisation's accuracy): the least distance
+    (m) from the defender (+inf without one), the most speed (m/s), the most offset from the centre line (m, 0
+    without corridor rows)."""
+
+    gap_m: np.ndarray
+    speed_mps: np.ndarray
+    offset_m: np.ndarray
 
 
 class SafetyProjection:
@@ -61,37 +90,60 @@ class SafetyProjection:
         # the most the jerk box can move each stage's acceleration from the initial state's (a bound the initial
         # state already breaks is relaxed to what is reachable, as the layer's ``channel_bounds``)
         self._a_reach = np.repeat(np.arange(1, k + 1) * model.dt, _JERK) * np.tile(uub[:_JERK], k)
-        # rows: accelerations (3K), R3 (g), corridor (2g), R6 cuts (g per iteration); unused rows are unbounded
+        # rows: accelerations (3K), R3 (g), corridor (2g), R6 cuts (g per iteration); unused rows are unbounded.
+        # Every rule row has its own slack variable, penalised by _SLACK_WEIGHT: the QP is always feasible
         self._r3, self._corridor, self._r6 = n, n + g, n + 3 * g
-        self._c = np.zeros((n + 3 * g + g * self.iterations, n))
-        self._c[:n] = su[self._acc]
-        # no proxsuite fallback: a QP the active set cannot settle is (nearly always) infeasible, and proxsuite took
-        # 80-180 ms to say so; the guard's SQP takes over instead
-        self._qp = DenseQP(n, self._c, constant_hessian=np.eye(n), fallback=False)
+        rule_rows = 3 * g + g * self.iterations
+        self._n = n + rule_rows
+        self._c = np.zeros((n + rule_rows, self._n))
+        self._c[:n, :n] = su[self._acc]
+        self._c[n:, n:] = np.eye(rule_rows)
+        hessian = np.diag(np.concatenate([np.ones(n), np.full(rule_rows, _SLACK_WEIGHT)]))
+        self._box_lo = np.concatenate([self._j_lo, np.full(rule_rows, -np.inf)])
+        self._box_hi = np.concatenate([self._j_hi, np.full(rule_rows, np.inf)])
+        self._qp = DenseQP(self._n, self._c, constant_hessian=hessian, fallback=False, max_changes=_MAX_CHANGES)
+        self.tolerated = False
 
     def __call__(self, x0: np.ndarray, u_hat: np.ndarray, us: np.ndarray, v_max: float | np.ndarray,
                  defender: np.ndarray | None, radius: float, safe: Callable[[np.ndarray], bool],
                  centre: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]] | None = None,
-                 corridor_m: float = 0.0) -> np.ndarray | None:
+                 corridor_m: float = 0.0,
+                 tolerate: Callable[[np.ndarray, Attainable], bool] | None = None) -> np.ndarray | None:
         """Inputs (K, 4) closest to ``u_hat`` (K, 4) within the limits and the linearised rules, starting from the
         layer's plan ``us`` (K, 4) from state ``x0`` (11,): speed at most ``v_max`` m/s (or per stage, (g,)); with
         ``defender`` (K + 1, 3), its predicted positions, at least ``radius`` m from them; with
         ``centre(positions) -> (points, tangents)`` (the centre line nearest to (g, 3) positions) and
         ``corridor_m`` > 0, within that box around it. ``safe(states) -> bool`` is the guard's own check of a
-        rolled-out plan (K + 1, 11). None if a QP is infeasible or no iterate passes ``safe``."""
+        rolled-out plan (K + 1, 11); where an iterate fails it because the limits could not meet the rules,
+        ``tolerate(states, attainable) -> bool`` (if given) judges it against what they could attain. None if
+        no iterate passes (``self.tolerated``: whether the last answer was a tolerated one)."""
+        self.tolerated = False
         k, g, n = self.k, self.g, _JERK * self.k
         free = self._sx @ x0                                       # (11K,): the states with J = 0
         a0 = free[self._acc]
         v_free = free[self._vel].reshape(k, 3)[:g]
         p_free = free[self._pos].reshape(k, 3)[:g]
         c = self._c
-        c[n:] = 0.0
+        c[n:, :n] = 0.0
         lo, hi = np.full(c.shape[0], -np.inf), np.full(c.shape[0], np.inf)
         lo[:n] = np.minimum(self._a_lo, a0 + self._a_reach) - a0
         hi[:n] = np.maximum(self._a_hi, a0 - self._a_reach) - a0
         target = np.ascontiguousarray(u_hat[:, :_JERK]).ravel()
         jerk = np.ascontiguousarray(us[:, :_JERK]).ravel()
         out = np.array(us, dtype=float)
+        if centre is not None and corridor_m > 0:
+            # the corridor's rows once, about the layer's plan: its nearest centre-line points barely move between
+            # iterates, and each costs a projection onto the track
+            points, tangents = centre(p_free + self._su_pos @ jerk)
+            e1 = np.column_stack([tangents[:, 1], -tangents[:, 0], np.zeros(g)])    # tangent x up: sideways
+            e1 /= np.maximum(np.linalg.norm(e1, axis=1), 1e-9)[:, None]
+            e2 = np.column_stack([-tangents[:, 2] * e1[:, 1], tangents[:, 2] * e1[:, 0],
+                                  tangents[:, 0] * e1[:, 1] - tangents[:, 1] * e1[:, 0]])  # tangent x sideways
+            for j, e in enumerate((e1, e2)):
+                rows = slice(self._corridor + j * g, self._corridor + (j + 1) * g)
+                c[rows, :n] = np.einsum("ki,kij->kj", e, self._su_pos)
+                mid = np.einsum("ki,ki->k", e, points - p_free)
+                lo[rows], hi[rows] = mid - corridor_m, mid + corridor_m
         for i in range(self.iterations):
             v = v_free + self._su_vel @ jerk
             p = p_free + self._su_pos @ jerk
@@ -99,7 +151,7 @@ class SafetyProjection:
             moving = speed > 1e-9
             nv = v / np.where(moving, speed, 1.0)[:, None]
             rows = slice(self._r6 + i * g, self._r6 + (i + 1) * g)
-            c[rows] = np.einsum("ki,kij->kj", nv, self._su_vel)
+            c[rows, :n] = np.einsum("ki,kij->kj", nv, self._su_vel)
             hi[rows] = np.where(moving, v_max - np.einsum("ki,ki->k", nv, v_free), np.inf)
             if defender is not None:
                 gap = p - defender[1:1 + g]
@@ -107,28 +159,36 @@ class SafetyProjection:
                 apart = dist > 1e-9
                 m = gap / np.where(apart, dist, 1.0)[:, None]
                 rows = slice(self._r3, self._r3 + g)
-                c[rows] = np.einsum("ki,kij->kj", m, self._su_pos)
+                c[rows, :n] = np.einsum("ki,kij->kj", m, self._su_pos)
                 lo[rows] = np.where(apart, radius + np.einsum("ki,ki->k", m, defender[1:1 + g] - p_free), -np.inf)
-            if centre is not None and corridor_m > 0:
-                points, tangents = centre(p)
-                e1 = np.cross(tangents, [0.0, 0.0, 1.0])
-                e1 /= np.maximum(np.linalg.norm(e1, axis=1), 1e-9)[:, None]
-                for j, e in enumerate((e1, np.cross(tangents, e1))):
-                    rows = slice(self._corridor + j * g, self._corridor + (j + 1) * g)
-                    c[rows] = np.einsum("ki,kij->kj", e, self._su_pos)
-                    mid = np.einsum("ki,ki->k", e, points - p_free)
-                    lo[rows], hi[rows] = mid - corridor_m, mid + corridor_m
-            # a rule row no jerk in the box can meet (the drone already too close, too fast or too wide at the
-            # first stages) asks for the most the box allows instead; the guard's check judges the outcome
-            reach = np.abs(c[n:]) @ self._j_hi
-            lo[n:] = np.minimum(lo[n:], reach)
-            hi[n:] = np.maximum(hi[n:], -reach)
             self._qp.set_rows(c)
-            solution = self._qp.solve(-target, lo, hi, self._j_lo, self._j_hi)
+            solution = self._qp.solve(np.concatenate([-target, np.zeros(self._n - n)]), lo, hi,
+                                      self._box_lo, self._box_hi)
             if solution is None:
                 return None
-            jerk = solution
+            jerk = solution[:n]
             out[:, :_JERK] = jerk.reshape(k, _JERK)
-            if safe(self.model.rollout(x0, out)):
+            xs = self.model.rollout(x0, out)
+            if safe(xs):
+                return out
+            attainable = self._attainable(solution[n:], i, v_max, radius if defender is not None else None,
+                                          corridor_m if centre is not None else 0.0)
+            if tolerate is not None and attainable is not None and tolerate(xs, attainable):
+                self.tolerated = True
                 return out
         return None
+
+    def _attainable(self, slack: np.ndarray, iteration: int, v_max: float | np.ndarray, radius: float | None,
+                    corridor_m: float) -> Attainable | None:
+        """The rules' attainable values (``Attainable``) from the rule rows' slacks at the solution of iteration
+        ``iteration`` (a row holds as ``bound - slack``); None if every slack is within ``_SLACK_TOL`` (the rows
+        were met: an iterate that still fails the guard's check is the linearisation's error, not the limits')."""
+        g = self.g
+        if np.max(np.abs(slack)) <= _SLACK_TOL:
+            return None
+        # slack columns follow the rows: R3 (g), corridor (2g), R6 cuts (g per iteration so far)
+        gap = np.full(g, np.inf) if radius is None else radius - np.maximum(slack[:g], 0.0)
+        offset = np.zeros(g) if corridor_m <= 0 else corridor_m + np.abs(slack[g:3 * g]).reshape(2, g).max(axis=0)
+        cuts = slack[3 * g:3 * g + g * (iteration + 1)].reshape(iteration + 1, g)
+        speed = v_max + np.maximum(-cuts, 0.0).max(axis=0)
+        return Attainable(gap, speed, offset)
