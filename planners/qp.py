@@ -73,6 +73,7 @@ class DenseQP:
         self._linv_rowmajor = (None if self._linv_const is None or self._kernel is None
                                else np.ascontiguousarray(self._linv_const))
         self._linv_diagonal = self._linv_rowmajor is not None and not np.any(np.tril(self._linv_rowmajor, -1))
+        self._diag = np.diag(self._linv_rowmajor).copy() if self._linv_diagonal else None
 
     def set_rows(self, c: np.ndarray) -> None:
         """New general rows ``C`` of the same shape (a linearisation that moved); the working set is kept as the
@@ -111,9 +112,9 @@ class DenseQP:
             return None
         lo = np.concatenate([lb, l])
         hi = np.concatenate([ub, u])
-        if np.any(lo > hi):
+        if (lo > hi).any():
             return None  # an empty interval: infeasible
-        q = self._forward(linv, g)
+        q = g / self._diag if h is None and self._diag is not None else self._forward(linv, g)   # L^-1 g
         x = self._active_set(linv, q, lo, hi)
         if x is None and self._working:
             self._working = []  # a working set carried over from a different problem can mislead: start cold

@@ -108,41 +108,71 @@ static void row_column(int n, const double *A, const double *L, int r, double *y
     }
 }
 
-/* S = Y^T Y (w x w) */
-static void gram(int n, int w, const double *Y, double *S) {
-    for (int i = 0; i < w; ++i)
-        for (int j = 0; j <= i; ++j) S[(long)i * w + j] = S[(long)j * w + i] = dot(n, Y + (long)i * n, Y + (long)j * n);
-}
-
-static void drop(int n, int *w, int k, int *rows, int *sides, double *Y) {
+static void drop(int n, int *w, int k, int *rows, int *sides, double *Y, double *G, double *yq) {
     for (int j = k; j + 1 < *w; ++j) {
         rows[j] = rows[j + 1];
         sides[j] = sides[j + 1];
+        yq[j] = yq[j + 1];
         memcpy(Y + (long)j * n, Y + (long)(j + 1) * n, sizeof(double) * n);
     }
     --*w;
+    for (int i = k; i < *w; ++i)  /* rows up */
+        memcpy(G + (long)i * n, G + (long)(i + 1) * n, sizeof(double) * (*w + 1));
+    for (int i = 0; i < *w; ++i)  /* columns left */
+        for (int j = k; j < *w; ++j) G[(long)i * n + j] = G[(long)i * n + j + 1];
+}
+
+/* append column y (its Gram entries with the working columns in gy, w of them) */
+static void append(int n, int *w, int r, int side, const double *y, const double *gy, const double *q, int *rows,
+                   int *sides, double *Y, double *G, double *yq) {
+    int k = *w;
+    rows[k] = r; sides[k] = side;
+    memcpy(Y + (long)k * n, y, sizeof(double) * n);
+    for (int j = 0; j < k; ++j) G[(long)j * n + k] = G[(long)k * n + j] = gy[j];
+    G[(long)k * n + k] = dot(n, y, y);
+    yq[k] = dot(n, y, q);
+    *w = k + 1;
+}
+
+/* S (w x w, contiguous) <- the Gram matrix G (stride n) */
+static void gram_copy(int n, int w, const double *G, double *S) {
+    for (int i = 0; i < w; ++i) memcpy(S + (long)i * w, G + (long)i * n, sizeof(double) * w);
 }
 
 /* The active-set iteration of DenseQP._active_set_numpy. A (n+m) x n, L n x n row-major; q = L^-1 g; working set
-   rows/sides/count in and (solved) out, capacity n. work: 2 n^2 + 6 n + 2 (n + m) doubles. Returns 1 solved (x),
-   0 failed (infeasible, singular, or max_changes spent), 2 the numpy path is needed. */
+   rows/sides/count in and (solved) out, capacity n. work: 3 n^2 + 8 n + 2 (n + m) doubles, iwork: m (n + 1) + 1
+   ints. The Gram matrix of the working columns is kept up to date (not rebuilt each change) and the general rows
+   are read as sparse rows: the sums are the dense ones without their zero terms, so the answers are the same.
+   Returns 1 solved (x), 0 failed (infeasible, singular, or max_changes spent), 2 the numpy path is needed. */
 int active_set(int n, int m, const double *A, const double *L, int diag, const double *q, const double *lo,
                const double *hi, int *rows, int *sides, int *count, int max_changes, double *x, long *changes,
-               double *work) {
+               double *work, int *iwork) {
     int nm = n + m;
     DIAG = diag;
-    double *Y = work, *S = Y + (long)n * n, *lam = S + (long)n * n, *rhs = lam + n, *yr = rhs + n,
-           *coef = yr + n, *tmp = coef + n, *ratio = tmp + n, *ax = ratio + n, *tol = ax + nm;
+    double *Y = work, *S = Y + (long)n * n, *G = S + (long)n * n, *lam = G + (long)n * n, *rhs = lam + n,
+           *yr = rhs + n, *coef = yr + n, *tmp = coef + n, *ratio = tmp + n, *gy = ratio + n, *yq = gy + n,
+           *ax = yq + n, *tol = ax + nm;
+    int *ptr = iwork, *idx = iwork + m + 1;
     int wr[4096], ws[4096];
     if (n > 4096) return 2;
+    /* the general rows' nonzeros (rows unbounded both ways are never read) */
+    ptr[0] = 0;
+    for (int i = 0; i < m; ++i) {
+        int k = ptr[i];
+        if (isfinite(lo[n + i]) || isfinite(hi[n + i])) {
+            const double *a = A + (long)(n + i) * n;
+            for (int j = 0; j < n; ++j) if (a[j] != 0.0) idx[k++] = j;
+        }
+        ptr[i + 1] = k;
+    }
     int w = 0;
     for (int j = 0; j < *count && w < n; ++j) {
         int r = rows[j], s = sides[j];
         double b = s > 0 ? hi[r] : lo[r];
         if (!isfinite(b)) continue;
-        wr[w] = r; ws[w] = s;
-        row_column(n, A, L, r, Y + (long)w * n);
-        ++w;
+        row_column(n, A, L, r, yr);
+        for (int i = 0; i < w; ++i) gy[i] = dot(n, Y + (long)i * n, yr);
+        append(n, &w, r, s, yr, gy, q, wr, ws, Y, G, yq);
     }
     for (int i = 0; i < nm; ++i) {
         double a = isfinite(lo[i]) ? fabs(lo[i]) : 0.0, b = isfinite(hi[i]) ? fabs(hi[i]) : 0.0;
@@ -155,8 +185,8 @@ int active_set(int n, int m, const double *A, const double *L, int diag, const d
         /* the equality problem of the working set */
         memcpy(tmp, q, sizeof(double) * n);
         if (w > 0) {
-            gram(n, w, Y, S);
-            for (int j = 0; j < w; ++j) rhs[j] = (ws[j] > 0 ? hi[wr[j]] : lo[wr[j]]) + dot(n, Y + (long)j * n, q);
+            gram_copy(n, w, G, S);
+            for (int j = 0; j < w; ++j) rhs[j] = (ws[j] > 0 ? hi[wr[j]] : lo[wr[j]]) + yq[j];
             if (!lu_solve(w, S, rhs)) { status = 0; goto out; }
             for (int j = 0; j < w; ++j) {
                 lam[j] = -rhs[j];
@@ -180,7 +210,7 @@ int active_set(int n, int m, const double *A, const double *L, int diag, const d
                 if (fabs(lam[j]) > big) big = fabs(lam[j]);
             }
             if (worst < -DUAL_TOL * (big > 1.0 ? big : 1.0)) {
-                drop(n, &w, k, wr, ws, Y);
+                drop(n, &w, k, wr, ws, Y, G, yq);
                 ++changed;
                 continue;
             }
@@ -188,8 +218,17 @@ int active_set(int n, int m, const double *A, const double *L, int diag, const d
         /* the most violated bound */
         int r = -1;
         double worst = -INFINITY, below_r = 0.0, above_r = 0.0;
-        for (int i = 0; i < nm; ++i)  /* a row unbounded both ways can never be violated */
-            ax[i] = i < n ? x[i] : (isfinite(lo[i]) || isfinite(hi[i]) ? dot(n, A + (long)i * n, x) : NAN);
+        for (int i = 0; i < n; ++i) ax[i] = x[i];
+        for (int i = 0; i < m; ++i) {
+            if (ptr[i + 1] == ptr[i] && !(isfinite(lo[n + i]) || isfinite(hi[n + i]))) {
+                ax[n + i] = NAN;  /* a row unbounded both ways can never be violated */
+                continue;
+            }
+            const double *a = A + (long)(n + i) * n;
+            double v = 0.0;
+            for (int k = ptr[i]; k < ptr[i + 1]; ++k) v += a[idx[k]] * x[idx[k]];
+            ax[n + i] = v;
+        }
         for (int j = 0; j < w; ++j) ax[wr[j]] = NAN;  /* working rows take no part */
         for (int i = 0; i < nm; ++i) {
             if (isnan(ax[i])) continue;
@@ -200,10 +239,11 @@ int active_set(int n, int m, const double *A, const double *L, int diag, const d
         if (r < 0 || worst <= tol[r]) { status = 1; goto out; }
         int side = above_r > below_r ? 1 : -1;
         row_column(n, A, L, r, yr);
+        for (int j = 0; j < w; ++j) gy[j] = dot(n, Y + (long)j * n, yr);
         if (w > 0) {
             /* does row r depend on the working rows? normal equations of Y coef = yr */
-            gram(n, w, Y, S);
-            for (int j = 0; j < w; ++j) coef[j] = dot(n, Y + (long)j * n, yr);
+            gram_copy(n, w, G, S);
+            memcpy(coef, gy, sizeof(double) * w);
             if (!lu_solve(w, S, coef)) { status = 2; goto out; }
             double res = 0.0, norm = 0.0;
             for (int i = 0; i < n; ++i) {
@@ -224,14 +264,13 @@ int active_set(int n, int m, const double *A, const double *L, int diag, const d
                     }
                 }
                 if (block < 0) { status = 0; goto out; }  /* no point meets them all: infeasible */
-                drop(n, &w, block, wr, ws, Y);
+                drop(n, &w, block, wr, ws, Y, G, yq);
+                for (int j = block; j < w; ++j) gy[j] = gy[j + 1];
                 ++changed;
             }
         }
         if (w >= n) { status = 2; goto out; }
-        wr[w] = r; ws[w] = side;
-        memcpy(Y + (long)w * n, yr, sizeof(double) * n);
-        ++w;
+        append(n, &w, r, side, yr, gy, q, wr, ws, Y, G, yq);
         ++changed;
     }
 out:
@@ -256,7 +295,7 @@ def _load():
         if lib is not None:
             fn = lib.active_set
             fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
-                           *[ctypes.c_void_p] * 6, ctypes.c_int, *[ctypes.c_void_p] * 3]
+                           *[ctypes.c_void_p] * 6, ctypes.c_int, *[ctypes.c_void_p] * 4]
             fn.restype = ctypes.c_int
             _fn = fn
     return _fn
@@ -274,31 +313,33 @@ class ActiveSetKernel:
         if _load() is None:
             raise RuntimeError("the active-set kernel needs a C compiler")
         self.n, self.m = n, m
-        self._work = np.empty(2 * n * n + 6 * n + 2 * (n + m))
+        self._work = np.empty(3 * n * n + 8 * n + 2 * (n + m))
+        self._iwork = np.empty(m * (n + 1) + 1, dtype=np.int32)
         self._rows = np.empty(n, dtype=np.int32)
         self._sides = np.empty(n, dtype=np.int32)
         self._count = ctypes.c_int(0)
         self._changes = ctypes.c_long(0)
+        # the per-call arguments that never move: pointers taken once (each attribute access costs ~1 us)
+        self._fixed = (ctypes.byref(self._count), ctypes.byref(self._changes), self._work.ctypes.data,
+                       self._rows.ctypes.data, self._sides.ctypes.data, self._iwork.ctypes.data)
 
     def __call__(self, a: np.ndarray, chol_rowmajor: np.ndarray, q: np.ndarray, lo: np.ndarray, hi: np.ndarray,
                  working: list[tuple[int, int]], max_changes: int,
                  diagonal: bool = False) -> tuple[int, np.ndarray, list[tuple[int, int]], int]:
         """(status, x, working set, changes) for ``A = [I; C]`` (n + m, n) C-contiguous, the row-major Cholesky
         factor of ``H`` (``diagonal``: it is, and the substitutions are divisions), ``q = L^-1 g`` and the bounds
-        (n + m,); ``working``: the warm start."""
+        (n + m,), all float64 and C-contiguous; ``working``: the warm start."""
         count = min(len(working), self.n)
+        rows, sides = self._rows, self._sides
         for j in range(count):
-            self._rows[j], self._sides[j] = working[j]
+            rows[j], sides[j] = working[j]
         self._count.value = count
         x = np.empty(self.n)
-        q = np.ascontiguousarray(q, dtype=np.float64)
-        lo = np.ascontiguousarray(lo, dtype=np.float64)
-        hi = np.ascontiguousarray(hi, dtype=np.float64)
-        status = _fn(self.n, self.m, a.ctypes.data, chol_rowmajor.ctypes.data, int(diagonal), q.ctypes.data,
-                     lo.ctypes.data, hi.ctypes.data, self._rows.ctypes.data, self._sides.ctypes.data,
-                     ctypes.byref(self._count), max_changes, x.ctypes.data, ctypes.byref(self._changes),
-                     self._work.ctypes.data)
+        count_p, changes_p, work_p, rows_p, sides_p, iwork_p = self._fixed
+        status = _fn(self.n, self.m, a.ctypes.data, chol_rowmajor.ctypes.data, diagonal, q.ctypes.data,
+                     lo.ctypes.data, hi.ctypes.data, rows_p, sides_p, count_p, max_changes, x.ctypes.data,
+                     changes_p, work_p, iwork_p)
         solved = []
         if status == SOLVED:
-            solved = [(int(self._rows[j]), int(self._sides[j])) for j in range(self._count.value)]
-        return status, x, solved, int(self._changes.value)
+            solved = list(zip(rows[:self._count.value].tolist(), sides[:self._count.value].tolist(), strict=True))
+        return status, x, solved, self._changes.value

@@ -233,7 +233,8 @@ class LMPGPlanner:
         defenders = self._defenders(obs, opp_state, prediction)
         if self.guard and self._unsafe(obs, states, defenders):
             # repaired against the defender (hypothesis) the policy's plan comes closest to
-            nearest = min(defenders, key=lambda d: self._gap(states, d[1]))[1] if defenders else prediction
+            nearest = (defenders[0][1] if len(defenders) == 1 else
+                       min(defenders, key=lambda d: self._gap(states, d[1]))[1] if defenders else prediction)
             projected = self._project_safely(obs, ego_state, u_hat, us, nearest, defenders)
             if projected is not None:
                 us, states, repair = projected, self.model.rollout(ego_state, projected), "projection"
@@ -287,7 +288,8 @@ class LMPGPlanner:
     def _gaps(self, states: np.ndarray, defender: np.ndarray) -> np.ndarray:
         """The distances (m) of ``states`` from ``defender`` at the guard's stages (g,)."""
         g = self._guard_stages
-        return np.linalg.norm(states[1:1 + g, 0:3] - defender[1:1 + g, 0:3], axis=1)
+        d = states[1:1 + g, 0:3] - defender[1:1 + g, 0:3]
+        return np.sqrt(np.einsum("ki,ki->k", d, d))
 
     def _unsafe(self, obs: Observation, states: np.ndarray, defenders: list[tuple[str, np.ndarray]],
                 attainable: Attainable | None = None, against: np.ndarray | None = None) -> str:
@@ -300,7 +302,8 @@ class LMPGPlanner:
         limits = self._speed_limits(obs, limit)
         if attainable is not None:
             limits = np.maximum(limits, attainable.speed_mps + _ATTAINABLE_TOL)
-        over = np.linalg.norm(states[1:1 + g, 3:6], axis=1) - limits
+        v = states[1:1 + g, 3:6]
+        over = np.sqrt(np.einsum("ki,ki->k", v, v)) - limits
         k = int(np.argmax(over))
         if over[k] > 0:
             why = "its speed now, within R6's grace" if limits[k] > limit else "R6 less the guard's margin"
@@ -330,10 +333,10 @@ class LMPGPlanner:
         from its last plan as the attacker, which was before the referee's switch) its speed now, if higher, until
         ``lmpg_guard.r6_grace_margin_s`` before the grace ends. No plan meets the limit from the first stage on when
         the drone has just overtaken at the attacker's speed."""
-        limits = np.full(self._guard_stages, limit)
         if (obs.ego_is_attacker or self._last_attacking_t is None
                 or not self.config.lmpg_guard.hold_speed_in_r6_grace):
-            return limits
+            return np.full(self._guard_stages, limit)
+        limits = np.full(self._guard_stages, limit)
         hold_until = (self._last_attacking_t + self.rules.speed_limit_grace_s
                       - self.config.lmpg_guard.r6_grace_margin_s)
         now = float(np.linalg.norm(obs.players[obs.ego].v))

@@ -134,16 +134,16 @@ class SafetyProjection:
         if centre is not None and corridor_m > 0:
             # the corridor's rows once, about the layer's plan: its nearest centre-line points barely move between
             # iterates, and each costs a projection onto the track
-            points, tangents = centre(p_free + self._su_pos @ jerk)
-            e1 = np.column_stack([tangents[:, 1], -tangents[:, 0], np.zeros(g)])    # tangent x up: sideways
-            e1 /= np.maximum(np.linalg.norm(e1, axis=1), 1e-9)[:, None]
-            e2 = np.column_stack([-tangents[:, 2] * e1[:, 1], tangents[:, 2] * e1[:, 0],
-                                  tangents[:, 0] * e1[:, 1] - tangents[:, 1] * e1[:, 0]])  # tangent x sideways
-            for j, e in enumerate((e1, e2)):
-                rows = slice(self._corridor + j * g, self._corridor + (j + 1) * g)
-                c[rows, :n] = np.einsum("ki,kij->kj", e, self._su_pos)
-                mid = np.einsum("ki,ki->k", e, points - p_free)
-                lo[rows], hi[rows] = mid - corridor_m, mid + corridor_m
+            points, t = centre(p_free + self._su_pos @ jerk)
+            e = np.empty((2, g, 3))                       # the normals: tangent x up (sideways), tangent x that
+            e[0, :, 0], e[0, :, 1], e[0, :, 2] = t[:, 1], -t[:, 0], 0.0
+            e[0] /= np.maximum(np.sqrt(e[0, :, 0] ** 2 + e[0, :, 1] ** 2), 1e-9)[:, None]
+            e[1, :, 0], e[1, :, 1] = -t[:, 2] * e[0, :, 1], t[:, 2] * e[0, :, 0]
+            e[1, :, 2] = t[:, 0] * e[0, :, 1] - t[:, 1] * e[0, :, 0]
+            rows = slice(self._corridor, self._corridor + 2 * g)
+            c[rows, :n] = np.einsum("dki,kij->dkj", e, self._su_pos).reshape(2 * g, n)
+            mid = np.einsum("dki,ki->dk", e, points - p_free).ravel()
+            lo[rows], hi[rows] = mid - corridor_m, mid + corridor_m
         for i in range(self.iterations):
             v = v_free + self._su_vel @ jerk
             p = p_free + self._su_pos @ jerk
