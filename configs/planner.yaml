@@ -62,10 +62,10 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # the 2-core machine during HIL races (planner solve p50 36-67 ms there)
   projection_iterations: 4  # repair first by projecting the network's reference onto the guard's rules,
                           # linearised and elastic (planners/lmpg/safety_projection.py), up to this many times, the
-                          # SQP where that fails (0: SQP only). 2026-12-22, 40 async target-1 races each, same
-                          # hour: 35 won against 34 with the SQP only, lmpg's race p99 2.4 ms against 8.2; on the
-                          # bench's 368 states the projection repairs 90 of 90 (the SQP none); docs/results.md. (With
-                          # hard rows, before: 54 of 90, and 28-30 races won against 32-35)
+                          # SQP where that fails (0: SQP only). 2026-12-22, 40 async target-1 races each, two
+                          # hours: 35 and 33 won against 34 and 39 with the SQP only, lmpg's race p99 2.4 and 1.2 ms
+                          # against 8.2 and 5.8; on the bench's 368 states the projection repairs 90 of 90 (the SQP
+                          # none); docs/results.md. (With hard rows, before: 54 of 90, 28-30 races against 32-35)
   projection_corridor_m: 0.5  # ... keeping the plan within this of the centre line (linearised). Without it
                           # the slowed plans missed gates (4 of 4 sync races lost by R4); 0.7: 5 of 40 won
   prediction: constant_acceleration  # the opponent's future that the guard checks the plan against and its

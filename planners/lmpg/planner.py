@@ -30,7 +30,8 @@ only what that cannot repair goes to the SQP (``Plan.extras["repair"]``: "projec
 limits cannot meet the rules at all (the drone already too close, or too fast in the first 0.1-0.2 s), a projected
 plan is judged against what they could attain there instead (``Plan.extras["tolerated"]``), as a converged SQP
 repair is flown: on 368 race states the SQP came no nearer to the rules in any of the 27 such states. Projection
-first: solve p99 2.4 ms instead of 8.2 in target-1 races, 35 of 40 won against 34 (docs/results.md).
+first, in target-1 races: lmpg's race p99 2.4 and 1.2 ms instead of 8.2 and 5.8, 35 and 33 of 40 won against 34
+and 39 with the SQP only, in two hours (docs/results.md).
 """
 
 from __future__ import annotations

@@ -31,8 +31,8 @@ so.) One dense QP of 3K jerks and a slack per rule row, by the exact active-set 
 warm-started from the previous iteration's active set.
 
 Measured (docs/results.md, "The guard's projection, elastic"; 40 async races against ``mpc_cvel`` on the
-lemniscate, same hour): lmpg's race p99 2.4 ms against 8.2 with the SQP repairing every guarded plan, 35 won
-against 34; on the bench's 368 states it repairs all 90 guarded plans (the SQP none).
+lemniscate, two hours): lmpg's race p99 2.4 and 1.2 ms against 8.2 and 5.8 with the SQP repairing every guarded
+plan, 35 and 33 won against 34 and 39; on the bench's 368 states it repairs all 90 guarded plans (the SQP none).
 """
 
 from __future__ import annotations
