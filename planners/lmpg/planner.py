@@ -321,10 +321,7 @@ class LMPGPlanner:
                 attained = ", or what the limits attain" if need[k] < self.guard_distance else ""
                 return (f"{need[k] - short[k]:.2f} m from the {which} defender at {self._times[k]:.2f} s (R3 needs "
                         f"{need[k]:.2f} with the margin{attained})")
-        width = self.guard_corridor
-        if attainable is not None and width > 0:
-            width = np.maximum(width, attainable.offset_m + _ATTAINABLE_TOL)
-        if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress, width):
+        if self._off_corridor(states[1:1 + g, 0:3], obs.players[obs.ego].progress):
             return f"further than {self.guard_corridor} m from the centre line"
         return ""
 
@@ -344,14 +341,13 @@ class LMPGPlanner:
         limits[obs.t + self._times[:self._guard_stages] < hold_until] = max(limit, now)
         return limits
 
-    def _off_corridor(self, positions: np.ndarray, progress: float, width: float | np.ndarray | None = None) -> bool:
-        """Whether any of ``positions`` (n, 3) is further than the guard's corridor (or ``width``, per position)
-        from the centre line (gates (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
+    def _off_corridor(self, positions: np.ndarray, progress: float) -> bool:
+        """Whether any of ``positions`` (n, 3) is further than the guard's corridor from the centre line (gates
+        (R4) are 1.6 m wide, the track limit (R5) 2 m)."""
         if self.guard_corridor <= 0:
             return False
         points, _ = self._centre(positions, progress)
-        width = self.guard_corridor if width is None else width
-        return bool(np.any(np.linalg.norm(positions - points, axis=1) > width))
+        return bool(np.any(np.linalg.norm(positions - points, axis=1) > self.guard_corridor))
 
     def _project_safely(self, obs: Observation, ego_state: np.ndarray, u_hat: np.ndarray, us: np.ndarray,
                         prediction: np.ndarray | None, defenders: list[tuple[str, np.ndarray]]) -> np.ndarray | None:

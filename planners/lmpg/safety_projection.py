@@ -20,19 +20,20 @@ the (non-convex) outside of the ball, so meeting it meets R3; R6's row is a cut 
 plan that turns can meet while still too fast, so the cuts of every iterate are kept (Kelley's cutting planes:
 the polyhedron closes in on the ball).
 
-Every rule row is elastic: it has a slack of its own, penalised by ``_SLACK_WEIGHT`` (1e6 against the jerk's unit
-weight), so the QP is always feasible and a rule the actuation limits cannot meet (the drone already too close,
-too fast or too wide in the first stages) is met as nearly as they allow, jointly with the others. Such an iterate
-reports what the rules could attain (``Attainable``, per stage) and may be flown if the guard's check relaxed to
-those values passes (``tolerate``): on 368 race states (``tools.bench_lmpg``) the SQP the guard runs instead came
-no nearer to the rules in any of the 27 such states. (The rows were hard before, and one the box could not meet
-asked for the most the box allows: 36 of 90 repairs infeasible, spending up to 30 ms of active-set changes to say
-so.) One dense QP of 3K jerks and a slack per rule row, by the exact active-set solver of ``planners.qp``,
-warm-started from the previous iteration's active set.
+R3's and R6's rows are elastic: each has a slack of its own, penalised by ``_SLACK_WEIGHT`` (1e6 against the
+jerk's unit weight), so a rule the actuation limits cannot meet (the drone already too close or too fast in the
+first stages) is met as nearly as they allow, jointly with the other. Such an iterate reports what the rules
+could attain (``Attainable``, per stage) and may be flown if the guard's check relaxed to those values passes
+(``tolerate``): on 368 race states (``tools.bench_lmpg``) the SQP the guard would run instead came no nearer to
+the rules in any of the 27 such states. (Hard, those rows left 36 of 90 repairs infeasible, their active set
+spending up to 30 ms to say so.) The corridor's rows stay hard (a row the jerk box cannot meet asks for the most
+it allows): elastic, they traded the gates against the speed margin, and a slowed plan cut a gate at its frame
+in an emulator race. One dense QP of 3K jerks and a slack per R3 and R6 row, by the exact active-set solver of
+``planners.qp``, warm-started from the previous iteration's active set.
 
-Measured (docs/results.md, "The guard's projection, elastic"; 40 async races against ``mpc_cvel`` on the
-lemniscate, two hours): lmpg's race p99 2.4 and 1.2 ms against 8.2 and 5.8 with the SQP repairing every guarded
-plan, 35 and 33 won against 34 and 39; on the bench's 368 states it repairs all 90 guarded plans (the SQP none).
+Measured (docs/results.md, "The guard's projection, elastic"): on the bench's 368 states it repairs 73 of the 90
+refused plans (the other 17, the attacker already 0.5-0.7 m off the centre line before a gate, go to the SQP);
+40 async races against ``mpc_cvel`` on the lemniscate: see there.
 """
 
 from __future__ import annotations
@@ -59,12 +60,10 @@ _MAX_CHANGES = 120      # active-set changes per QP (the QP is feasible; more is
 class Attainable:
     """What the linearised rules could attain within the actuation limits where some could not be met, per
     stage 1..g (values of the rows at the QP's solution, to the linearisation's accuracy): the least distance
-    (m) from the defender (+inf without one), the most speed (m/s), the most offset from the centre line (m, 0
-    without corridor rows)."""
+    (m) from the defender (+inf without one) and the most speed (m/s)."""
 
     gap_m: np.ndarray
     speed_mps: np.ndarray
-    offset_m: np.ndarray
 
 
 class SafetyProjection:
@@ -91,16 +90,19 @@ class SafetyProjection:
         # state already breaks is relaxed to what is reachable, as the layer's ``channel_bounds``)
         self._a_reach = np.repeat(np.arange(1, k + 1) * model.dt, _JERK) * np.tile(uub[:_JERK], k)
         # rows: accelerations (3K), R3 (g), corridor (2g), R6 cuts (g per iteration); unused rows are unbounded.
-        # Every rule row has its own slack variable, penalised by _SLACK_WEIGHT: the QP is always feasible
+        # R3's and R6's rows have a slack variable each (columns n.. in that order), penalised by _SLACK_WEIGHT;
+        # the corridor's rows stay hard: a slack there would trade the gate (R4) against the speed margin, and
+        # the slowed plans then cut gates (R4 in an emulator race)
         self._r3, self._corridor, self._r6 = n, n + g, n + 3 * g
-        rule_rows = 3 * g + g * self.iterations
-        self._n = n + rule_rows
-        self._c = np.zeros((n + rule_rows, self._n))
+        slacks = g + g * self.iterations
+        self._n = n + slacks
+        self._c = np.zeros((n + 3 * g + g * self.iterations, self._n))
         self._c[:n, :n] = su[self._acc]
-        self._c[n:, n:] = np.eye(rule_rows)
-        hessian = np.diag(np.concatenate([np.ones(n), np.full(rule_rows, _SLACK_WEIGHT)]))
-        self._box_lo = np.concatenate([self._j_lo, np.full(rule_rows, -np.inf)])
-        self._box_hi = np.concatenate([self._j_hi, np.full(rule_rows, np.inf)])
+        self._c[self._r3 + np.arange(g), n + np.arange(g)] = 1.0
+        self._c[self._r6 + np.arange(g * self.iterations), n + g + np.arange(g * self.iterations)] = 1.0
+        hessian = np.diag(np.concatenate([np.ones(n), np.full(slacks, _SLACK_WEIGHT)]))
+        self._box_lo = np.concatenate([self._j_lo, np.full(slacks, -np.inf)])
+        self._box_hi = np.concatenate([self._j_hi, np.full(slacks, np.inf)])
         self._qp = DenseQP(self._n, self._c, constant_hessian=hessian, fallback=False, max_changes=_MAX_CHANGES)
         self.tolerated = False
 
@@ -143,7 +145,10 @@ class SafetyProjection:
             rows = slice(self._corridor, self._corridor + 2 * g)
             c[rows, :n] = np.einsum("dki,kij->dkj", e, self._su_pos).reshape(2 * g, n)
             mid = np.einsum("dki,ki->dk", e, points - p_free).ravel()
-            lo[rows], hi[rows] = mid - corridor_m, mid + corridor_m
+            # a row no jerk in the box can meet (the plan already that far out in the first stages) asks for the
+            # most the box allows
+            reach = np.abs(c[rows, :n]) @ self._j_hi
+            lo[rows], hi[rows] = np.minimum(mid - corridor_m, reach), np.maximum(mid + corridor_m, -reach)
         for i in range(self.iterations):
             v = v_free + self._su_vel @ jerk
             p = p_free + self._su_pos @ jerk
@@ -171,24 +176,22 @@ class SafetyProjection:
             xs = self.model.rollout(x0, out)
             if safe(xs):
                 return out
-            attainable = self._attainable(solution[n:], i, v_max, radius if defender is not None else None,
-                                          corridor_m if centre is not None else 0.0)
+            attainable = self._attainable(solution[n:], i, v_max, radius if defender is not None else None)
             if tolerate is not None and attainable is not None and tolerate(xs, attainable):
                 self.tolerated = True
                 return out
         return None
 
-    def _attainable(self, slack: np.ndarray, iteration: int, v_max: float | np.ndarray, radius: float | None,
-                    corridor_m: float) -> Attainable | None:
-        """The rules' attainable values (``Attainable``) from the rule rows' slacks at the solution of iteration
+    def _attainable(self, slack: np.ndarray, iteration: int, v_max: float | np.ndarray,
+                    radius: float | None) -> Attainable | None:
+        """The rules' attainable values (``Attainable``) from the slacks at the solution of iteration
         ``iteration`` (a row holds as ``bound - slack``); None if every slack is within ``_SLACK_TOL`` (the rows
         were met: an iterate that still fails the guard's check is the linearisation's error, not the limits')."""
         g = self.g
         if np.max(np.abs(slack)) <= _SLACK_TOL:
             return None
-        # slack columns follow the rows: R3 (g), corridor (2g), R6 cuts (g per iteration so far)
+        # slack columns: R3 (g), then R6's cuts (g per iteration so far)
         gap = np.full(g, np.inf) if radius is None else radius - np.maximum(slack[:g], 0.0)
-        offset = np.zeros(g) if corridor_m <= 0 else corridor_m + np.abs(slack[g:3 * g]).reshape(2, g).max(axis=0)
-        cuts = slack[3 * g:3 * g + g * (iteration + 1)].reshape(iteration + 1, g)
+        cuts = slack[g:g + g * (iteration + 1)].reshape(iteration + 1, g)
         speed = v_max + np.maximum(-cuts, 0.0).max(axis=0)
-        return Attainable(gap, speed, offset)
+        return Attainable(gap, speed)
