@@ -60,12 +60,13 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
   repair_time_budget_s: 0.15  # the repair's SQP budget (wall clock); a repair stopped by it while still
                           # unsafe is not flown (previous plan instead). 0.05 (sqp.time_budget_s) cut most repairs on
                           # the 2-core machine during HIL races (planner solve p50 36-67 ms there)
-  projection_iterations: 4  # repair first by projecting the network's reference onto the guard's rules,
-                          # linearised and elastic (planners/lmpg/safety_projection.py), up to this many times, the
-                          # SQP where that fails (0: SQP only). 2026-12-22, 40 async target-1 races each, two
-                          # hours: 35 and 33 won against 34 and 39 with the SQP only, lmpg's race p99 2.4 and 1.2 ms
-                          # against 8.2 and 5.8; on the bench's 368 states the projection repairs 90 of 90 (the SQP
-                          # none); docs/results.md. (With hard rows, before: 54 of 90, 28-30 races against 32-35)
+  projection_iterations: 0  # repair first by projecting the network's reference onto the guard's rules,
+                          # linearised (planners/lmpg/safety_projection.py: R3 and R6 elastic, the corridor hard),
+                          # up to this many times, the SQP where that fails (0: SQP only). 4, 2026-12-22 night, 40
+                          # async target-1 races: 34 won (33-35 over three versions) against 34-39 with the SQP only,
+                          # lmpg's race p99 1.4 ms against 5.8-8.2, no rule broken by lmpg in the fast world; on the
+                          # emulator two own R6 breaches (3.00 and 2.05 m/s) in ~150 s of racing on a starved host,
+                          # not yet compared with the SQP's there: off until it is (docs/results.md)
   projection_corridor_m: 0.5  # ... keeping the plan within this of the centre line (linearised). Without it
                           # the slowed plans missed gates (4 of 4 sync races lost by R4); 0.7: 5 of 40 won
   prediction: constant_acceleration  # the opponent's future that the guard checks the plan against and its

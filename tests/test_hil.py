@@ -542,7 +542,6 @@ def test_lmpg_sends_its_drone_only_the_checked_part_of_its_plans(tmp_path):
     # each SQP repair went out whole and each of the policy's own or projected plans cut (a refused repair re-sends
     # the last plan; the plan computed as the race finished is not sent)
     by_sqp = lmpg["guarded"] - lmpg["projected"]
-    assert lmpg["projected"] > 0
     assert knots["d0"].count(whole) >= by_sqp - 1
     assert knots["d0"].count(checked) >= lmpg["statuses"].get("ok", 0) - by_sqp - 1
     assert set(knots["d1"]) == {whole}

@@ -619,9 +619,9 @@ def test_a_drone_is_sent_only_the_part_of_an_lmpg_plan_its_guard_checked(tmp_pat
     trainer._save(tmp_path / "checkpoint.pt")
     game = trainer.game
     track = game.tracks[0]
-    sqp_only = replace(game.config, lmpg_guard=replace(game.config.lmpg_guard, projection_iterations=0))
-    planners = [LMPGPlanner(track, game.rules, cfg, tmp_path / "checkpoint.pt", timed=False)
-                for cfg in (game.config, sqp_only)]
+    planners = [LMPGPlanner(track, game.rules, replace(game.config, lmpg_guard=replace(
+        game.config.lmpg_guard, projection_iterations=iterations)), tmp_path / "checkpoint.pt", timed=False)
+        for iterations in (4, 0)]
     rng = np.random.default_rng(3)
     seen = {"": 0, "projection": 0, "sqp": 0}
     for trial in range(160):

@@ -37,9 +37,10 @@ from tools.bench_planners import observations, solve_sequence, summarise  # noqa
 
 
 def register_variants(name: str) -> list[str]:
-    """``lmpg_unguarded``: the same checkpoint with the guard off (the bare policy's latency), and ``lmpg_sqp``:
-    its guard repairing by the SQP only (``lmpg_guard.projection_iterations`` 0, the default before the elastic
-    projection). Returns the names registered."""
+    """``lmpg_unguarded``: the same checkpoint with the guard off (the bare policy's latency); ``lmpg_sqp`` and
+    ``lmpg_projected``: its guard repairing by the SQP only, or by the projection first
+    (``lmpg_guard.projection_iterations`` 0 or 4), whichever the configuration's default is. Returns the names
+    registered."""
     from dataclasses import replace
 
     from planners.lmpg.planner import LMPGPlanner, model_path
@@ -52,13 +53,16 @@ def register_variants(name: str) -> list[str]:
     def unguarded(ctx):
         return LMPGPlanner(ctx.track, ctx.rules, ctx.config, checkpoint(ctx), "lmpg_unguarded", guard=False)
 
-    def sqp_only(ctx):
-        guard = replace(ctx.config.lmpg_guard, projection_iterations=0)
-        return LMPGPlanner(ctx.track, ctx.rules, replace(ctx.config, lmpg_guard=guard), checkpoint(ctx), "lmpg_sqp")
+    def repairing(label: str, iterations: int):
+        def make(ctx):
+            guard = replace(ctx.config.lmpg_guard, projection_iterations=iterations)
+            return LMPGPlanner(ctx.track, ctx.rules, replace(ctx.config, lmpg_guard=guard), checkpoint(ctx), label)
+        return make
 
     register("lmpg_unguarded", unguarded)
-    register("lmpg_sqp", sqp_only)
-    return ["lmpg_unguarded", "lmpg_sqp"]
+    register("lmpg_sqp", repairing("lmpg_sqp", 0))
+    register("lmpg_projected", repairing("lmpg_projected", 4))
+    return ["lmpg_unguarded", "lmpg_sqp", "lmpg_projected"]
 
 
 def bench_training(track: str, seconds: float) -> dict:

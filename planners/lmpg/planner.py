@@ -23,15 +23,15 @@ triggers, which ``Plan.extras["guarded"]`` records (and the race log counts); it
 (``LMPGPlanner(..., guard=False)``) to measure the bare policy. A repair that fails, or stops unconverged (the SQP's
 wall-clock budget on a loaded machine) while the plan still breaks one of the guard's conditions, is not flown: the
 planner keeps its previous plan (``FALLBACK``, counted in ``guard_rejections``), as the MPCs do when their solve
-fails. A converged repair is flown as the MPC would fly it. With ``lmpg_guard.projection_iterations`` > 0 (the
-default) the guard first projects the network's reference onto the rules it checks
-(``planners.lmpg.safety_projection``: the layer's QP with R6, R3 and a corridor added, linearised and elastic), and
-only what that cannot repair goes to the SQP (``Plan.extras["repair"]``: "projection" or "sqp"). Where the actuation
+fails. A converged repair is flown as the MPC would fly it. With ``lmpg_guard.projection_iterations`` > 0 the
+guard first projects the network's reference onto the rules it checks (``planners.lmpg.safety_projection``: the
+layer's QP with R6, R3 and a corridor added, linearised, R3 and R6 elastic), and only what that cannot repair goes
+to the SQP (``Plan.extras["repair"]``: "projection" or "sqp"). Where the actuation
 limits cannot meet the rules at all (the drone already too close, or too fast in the first 0.1-0.2 s), a projected
 plan is judged against what they could attain there instead (``Plan.extras["tolerated"]``), as a converged SQP
 repair is flown: on 368 race states the SQP came no nearer to the rules in any of the 27 such states. Projection
-first, in target-1 races: lmpg's race p99 2.4 and 1.2 ms instead of 8.2 and 5.8, 35 and 33 of 40 won against 34
-and 39 with the SQP only, in two hours (docs/results.md).
+first, in 40 target-1 races: lmpg's race p99 1.4 ms instead of 5.8-8.2, 34 won against 34-39 with the SQP only;
+off by default until its emulator races are compared with the SQP's (docs/results.md).
 """
 
 from __future__ import annotations
