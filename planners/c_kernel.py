@@ -9,6 +9,7 @@ Without a compiler :func:`load_c_kernel` returns None and the caller uses its nu
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -39,3 +40,16 @@ def load_c_kernel(name: str, source: str) -> ctypes.CDLL | None:
         return ctypes.CDLL(str(out))
     except (OSError, subprocess.CalledProcessError):
         return None
+
+
+@functools.cache
+def c_function(name: str, source: str, symbol: str, argtypes: tuple, restype):
+    """Function ``symbol`` of the kernel built from ``source`` (:func:`load_c_kernel`), its ctypes signature set,
+    or None without a compiler; built and bound once per process."""
+    lib = load_c_kernel(name, source)
+    if lib is None:
+        return None
+    fn = getattr(lib, symbol)
+    fn.argtypes = list(argtypes)
+    fn.restype = restype
+    return fn

@@ -18,7 +18,7 @@ import ctypes
 
 import numpy as np
 
-from planners.c_kernel import load_c_kernel
+from planners.c_kernel import c_function
 
 SOLVED, FAILED, USE_NUMPY = 1, 0, 2
 
@@ -283,22 +283,12 @@ out:
 }
 """
 
-_fn = None
-_tried = False
+_ARGTYPES = (ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int, *[ctypes.c_void_p] * 6,
+             ctypes.c_int, *[ctypes.c_void_p] * 4)
 
 
 def _load():
-    global _fn, _tried
-    if not _tried:
-        _tried = True
-        lib = load_c_kernel("dense_qp_active_set", _SOURCE)
-        if lib is not None:
-            fn = lib.active_set
-            fn.argtypes = [ctypes.c_int, ctypes.c_int, ctypes.c_void_p, ctypes.c_void_p, ctypes.c_int,
-                           *[ctypes.c_void_p] * 6, ctypes.c_int, *[ctypes.c_void_p] * 4]
-            fn.restype = ctypes.c_int
-            _fn = fn
-    return _fn
+    return c_function("dense_qp_active_set", _SOURCE, "active_set", _ARGTYPES, ctypes.c_int)
 
 
 def available() -> bool:
@@ -320,6 +310,7 @@ class ActiveSetKernel:
         self._count = ctypes.c_int(0)
         self._changes = ctypes.c_long(0)
         # the per-call arguments that never move: pointers taken once (each attribute access costs ~1 us)
+        self._fn = _load()
         self._fixed = (ctypes.byref(self._count), ctypes.byref(self._changes), self._work.ctypes.data,
                        self._rows.ctypes.data, self._sides.ctypes.data, self._iwork.ctypes.data)
 
@@ -336,7 +327,7 @@ class ActiveSetKernel:
         self._count.value = count
         x = np.empty(self.n)
         count_p, changes_p, work_p, rows_p, sides_p, iwork_p = self._fixed
-        status = _fn(self.n, self.m, a.ctypes.data, chol_rowmajor.ctypes.data, diagonal, q.ctypes.data,
+        status = self._fn(self.n, self.m, a.ctypes.data, chol_rowmajor.ctypes.data, diagonal, q.ctypes.data,
                      lo.ctypes.data, hi.ctypes.data, rows_p, sides_p, count_p, max_changes, x.ctypes.data,
                      changes_p, work_p, iwork_p)
         solved = []

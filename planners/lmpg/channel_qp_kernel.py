@@ -17,7 +17,7 @@ import ctypes
 
 import numpy as np
 
-from planners.c_kernel import load_c_kernel
+from planners.c_kernel import c_function
 
 MAX_N = 64
 
@@ -214,22 +214,12 @@ void channel_qp(long rows, int n, const double *uh, const double *h0, const doub
 }
 """
 
-_fn = None
-_tried = False
+_ARGTYPES = (ctypes.c_long, ctypes.c_int, *[ctypes.c_void_p] * 5, ctypes.c_double, ctypes.c_int,
+             *[ctypes.c_void_p] * 4)
 
 
 def _load():
-    global _fn, _tried
-    if not _tried:
-        _tried = True
-        lib = load_c_kernel("lmpg_channel_qp", _SOURCE)
-        if lib is not None:
-            fn = lib.channel_qp
-            fn.argtypes = [ctypes.c_long, ctypes.c_int, *[ctypes.c_void_p] * 5, ctypes.c_double, ctypes.c_int,
-                           *[ctypes.c_void_p] * 4]
-            fn.restype = None
-            _fn = fn
-    return _fn
+    return c_function("lmpg_channel_qp", _SOURCE, "channel_qp", _ARGTYPES, None)
 
 
 def available() -> bool:
@@ -262,7 +252,8 @@ class ChannelSolver:
     inference path, where the per-call allocations cost more than the kernel. Same kernel, same numbers."""
 
     def __init__(self, rows: int, n: int, tol: float = 1e-9, max_iter: int = 60):
-        if _load() is None:
+        self._fn = _load()
+        if self._fn is None:
             raise RuntimeError("the channel-QP kernel needs a C compiler")
         if n > MAX_N:
             raise ValueError(f"horizon {n} exceeds the kernel's {MAX_N} stages")
@@ -283,5 +274,6 @@ class ChannelSolver:
         np.negative(y_lo, out=buf[2])
         np.negative(u_lo, out=buf[4])
         p = self._ptrs
-        _fn(self.rows, self.n, p[0], p[1], p[2], p[3], p[4], self.tol, self.max_iter, p[5], p[6], p[7], p[8])
+        self._fn(self.rows, self.n, p[0], p[1], p[2], p[3], p[4], self.tol, self.max_iter, p[5], p[6], p[7],
+                 p[8])
         return self._u, bool((self._iters >= 0).all())
