@@ -64,9 +64,10 @@ lmpg_guard:               # lmpg's guard (planners/lmpg/planner.py)
                           # linearised (planners/lmpg/safety_projection.py: R3 and R6 elastic, the corridor hard),
                           # up to this many times, the SQP where that fails (0: SQP only). 4, 2026-12-22 night, 40
                           # async target-1 races: 34 won (33-35 over three versions) against 34-39 with the SQP only,
-                          # lmpg's race p99 1.4 ms against 5.8-8.2, no rule broken by lmpg in the fast world; on the
-                          # emulator two own R6 breaches (3.00 and 2.05 m/s) in ~150 s of racing on a starved host,
-                          # not yet compared with the SQP's there: off until it is (docs/results.md)
+                          # lmpg's race p99 1.4 ms against 5.8-8.2, no rule broken by lmpg in the fast world. On the
+                          # emulator, seeds 1-6 each way in one hour: 1 own rule broken in 120 s of racing (R6) against
+                          # 2 in 112 s (R4, R4) with the SQP only; 2 against 0 earlier on a starved host. Off until a
+                          # larger comparison there (docs/results.md)
   projection_corridor_m: 0.5  # ... keeping the plan within this of the centre line (linearised). Without it
                           # the slowed plans missed gates (4 of 4 sync races lost by R4); 0.7: 5 of 40 won
   prediction: constant_acceleration  # the opponent's future that the guard checks the plan against and its
