@@ -72,7 +72,7 @@ def summarise(name: str, records: dict) -> dict:
             "cpu_time_ms": percentiles_ms(records["cpu"]), "mean_iterations": float(np.mean(records["iterations"])),
             "failures": int(failures), "statuses": {s: statuses.count(s) for s in sorted(set(statuses))},
             "repaired": sum(bool(r) for r in records.get("repairs", [])),
-            "repairs": {r: records["repairs"].count(r) for r in sorted(set(records.get("repairs", []))) if r}}
+            "repairs": {r: records.get("repairs", []).count(r) for r in sorted(set(records.get("repairs", []))) if r}}
 
 
 def bench_planner(name: str, ctx: PlannerContext, obs_seq, players: int) -> dict:

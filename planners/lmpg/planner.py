@@ -234,8 +234,7 @@ class LMPGPlanner:
         defenders = self._defenders(obs, opp_state, prediction)
         if self.guard and self._unsafe(obs, states, defenders):
             # repaired against the defender (hypothesis) the policy's plan comes closest to
-            nearest = (defenders[0][1] if len(defenders) == 1 else
-                       min(defenders, key=lambda d: self._gap(states, d[1]))[1] if defenders else prediction)
+            nearest = min(defenders, key=lambda d: self._gap(states, d[1]))[1] if defenders else prediction
             projected = self._project_safely(obs, ego_state, u_hat, us, nearest, defenders)
             if projected is not None:
                 us, states, repair = projected, self.model.rollout(ego_state, projected), "projection"
@@ -331,10 +330,10 @@ class LMPGPlanner:
         from its last plan as the attacker, which was before the referee's switch) its speed now, if higher, until
         ``lmpg_guard.r6_grace_margin_s`` before the grace ends. No plan meets the limit from the first stage on when
         the drone has just overtaken at the attacker's speed."""
+        limits = np.full(self._guard_stages, limit)
         if (obs.ego_is_attacker or self._last_attacking_t is None
                 or not self.config.lmpg_guard.hold_speed_in_r6_grace):
-            return np.full(self._guard_stages, limit)
-        limits = np.full(self._guard_stages, limit)
+            return limits
         hold_until = (self._last_attacking_t + self.rules.speed_limit_grace_s
                       - self.config.lmpg_guard.r6_grace_margin_s)
         now = float(np.linalg.norm(obs.players[obs.ego].v))

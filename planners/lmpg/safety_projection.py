@@ -131,6 +131,7 @@ class SafetyProjection:
         lo[:n] = np.minimum(self._a_lo, a0 + self._a_reach) - a0
         hi[:n] = np.maximum(self._a_hi, a0 - self._a_reach) - a0
         target = np.ascontiguousarray(u_hat[:, :_JERK]).ravel()
+        gradient = np.concatenate([-target, np.zeros(self._n - n)])   # the slacks' own terms are 0
         jerk = np.ascontiguousarray(us[:, :_JERK]).ravel()
         out = np.array(us, dtype=float)
         if centre is not None and corridor_m > 0:
@@ -167,8 +168,7 @@ class SafetyProjection:
                 c[rows, :n] = np.einsum("ki,kij->kj", m, self._su_pos)
                 lo[rows] = np.where(apart, radius + np.einsum("ki,ki->k", m, defender[1:1 + g] - p_free), -np.inf)
             self._qp.set_rows(c)
-            solution = self._qp.solve(np.concatenate([-target, np.zeros(self._n - n)]), lo, hi,
-                                      self._box_lo, self._box_hi)
+            solution = self._qp.solve(gradient, lo, hi, self._box_lo, self._box_hi)
             if solution is None:
                 return None
             jerk = solution[:n]
