@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from tests.realtime import ATTEMPTS, emulator_slips, rerun_if_the_emulator_slipped
+from tests.realtime import ATTEMPTS, emulator_slips, referee_starved, rerun_if_the_emulator_slipped
 
 
 def _metrics(folder, slips: int) -> None:
@@ -57,3 +57,32 @@ def test_a_machine_that_slips_on_every_attempt_fails_with_what_the_emulator_meas
         starved(tmp_path=tmp_path)
     assert len(seen) == ATTEMPTS
     assert any(f"on all {ATTEMPTS} attempts" in note and "3 clock slips" in note for note in info.value.__notes__)
+
+
+def _result(folder, detail: str) -> None:
+    (folder / "race").mkdir(exist_ok=True)
+    (folder / "race" / "result.json").write_text(json.dumps(
+        {"reason": "lead_time", "events": [{"t": 0.21, "kind": "finish", "player": None, "detail": detail}]}))
+
+
+def test_a_failure_where_the_referee_fell_behind_is_run_again_and_another_verdict_is_not(tmp_path):
+    """The referee node's own verdict that it fell behind (the groundstation starved) counts as a machine that did
+    not keep real time, even with the emulator on time; a race that ended for any other reason does not."""
+    seen = []
+
+    @rerun_if_the_emulator_slipped
+    def flaky(tmp_path):
+        seen.append(tmp_path)
+        _metrics(tmp_path, slips=0)
+        _result(tmp_path, "the referee fell 1.25 s behind the race (this computer starved the groundstation)"
+                if len(seen) == 1 else "R8")
+        assert len(seen) == 2, "no violation: the race ended by lead time"
+
+    with pytest.warns(UserWarning, match="did not keep real time.*referee fell 1.25 s behind"):
+        flaky(tmp_path=tmp_path)
+    assert [p.name for p in seen] == ["attempt-1", "attempt-2"]
+
+    other = tmp_path / "other"
+    other.mkdir()
+    _result(other, "player 1 completed 5 laps")
+    assert referee_starved(other) == ""
